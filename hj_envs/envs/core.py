@@ -1,0 +1,216 @@
+"""One Gymnasium env class for every (system, task) pair."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from hj_envs.envs.presets import build_preset
+from hj_envs.envs.tasks import Task
+from hj_envs.integrators import INTEGRATORS
+from hj_envs.ops import FloatOps
+from hj_envs.system import ControlAffineSystem
+
+__all__ = ["ReachabilityEnv", "action_to_control", "observation_space_for"]
+
+#: non-periodic observation bounds are the domain widened by this fraction of its width on each
+#: side; an episode ends as soon as the state leaves the domain, so observations stay inside
+OBS_MARGIN = 0.1
+
+
+def observation_space_for(system: ControlAffineSystem) -> gym.spaces.Box:
+    low = np.array(system.domain_low, dtype=np.float64)
+    high = np.array(system.domain_high, dtype=np.float64)
+    margin = OBS_MARGIN * (high - low)
+    periodic = np.zeros(system.state_dim, dtype=bool)
+    periodic[list(system.periodic_dims)] = True
+    low = np.where(periodic, low, low - margin)
+    high = np.where(periodic, high, high + margin)
+    return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+
+def action_to_control(system: ControlAffineSystem, action: np.ndarray) -> np.ndarray:
+    """Map actions in ``[-1, 1]^m`` affinely onto the control set's bounding box (then project onto
+    the set, for non-box sets). Works on ``[m]`` and ``[N, m]``."""
+    lo, hi = (np.asarray(b) for b in system.control_set.bounds)
+    a = np.clip(action, -1.0, 1.0)
+    u = lo + 0.5 * (a + 1.0) * (hi - lo)
+    return system.control_set.project(u)
+
+
+class ReachabilityEnv(gym.Env):
+    """A reachability system driven by a task.
+
+    ## Dynamics
+    The system's own ``dx/dt = f(x) + G(x) u`` (``env.unwrapped.system``), integrated with a
+    fixed step ``task.dt`` (RK4 by default) and the action held over the step.
+
+    ## Action space
+    ``Box(-1, 1, (m,), float32)``, mapped affinely to the control bounds (e.g. ``[-1.1, 1.1]`` rad/s
+    of steering for Dubins3D). Out-of-range actions are clipped; NaN actions raise.
+
+    ## Observation space
+    The physical state (float32), e.g. ``(px, py, theta)``; angles in ``[-pi, pi)``.
+
+    ## Reward
+    The increase of the task's progress potential (see :mod:`hj_envs.envs.tasks`) plus
+    ``task.success_bonus`` on the step that succeeds.
+
+    ## Cost
+    ``info["cost"] = 1.0`` on a step whose state is in the failure set (avoid: the target, e.g.
+    the obstacle; reach: out of the domain or the deadline missed), else ``0.0``.
+
+    ## Starting state
+    Drawn by the task from ``self.np_random``; ``reset(options={"state": x})`` sets it instead.
+
+    ## Episode end
+    Terminated on success, on leaving the domain, on failure (if ``terminate_on_failure``), and for
+    reach tasks at the deadline; truncated by the registered ``max_episode_steps``.
+
+    ## Arguments
+    * ``preset``: a registered pair (``"dubins3d-avoid"``, ...), or pass ``system`` and ``task``;
+    * ``system_params``: overrides of the preset system's parameters;
+    * ``integrator``: ``"rk4"`` or ``"euler"``; ``substeps``: integration steps per env step;
+    * ``terminate_on_failure``: end the episode on entering the failure set (default True);
+    * ``render_mode``: ``"rgb_array"`` or ``"human"``.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        preset: str | None = None,
+        *,
+        system: ControlAffineSystem | None = None,
+        task: Task | None = None,
+        system_params: dict | None = None,
+        integrator: str = "rk4",
+        substeps: int = 1,
+        terminate_on_failure: bool = True,
+        render_mode: str | None = None,
+    ):
+        if preset is not None:
+            if system is not None or task is not None:
+                raise ValueError("pass either preset or system and task, not both")
+            system, task = build_preset(preset, system_params)
+        elif system is None or task is None:
+            raise ValueError("ReachabilityEnv needs a preset, or a system and a task")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {integrator!r}; known: {sorted(INTEGRATORS)}")
+        if int(substeps) < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
+        self.system, self.task = system, task
+        self.integrator, self.substeps = integrator, int(substeps)
+        self._integrate = INTEGRATORS[integrator]
+        self._h = task.dt / self.substeps
+        self.terminate_on_failure = bool(terminate_on_failure)
+        self.render_mode = render_mode
+        self.observation_space = observation_space_for(system)
+        m = system.control_dim
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (m,), dtype=np.float32)
+        self._c_lo = np.asarray(system.control_set.bounds[0])
+        self._c_span = np.asarray(system.control_set.bounds[1]) - self._c_lo
+        self._is_box = type(system.control_set).__name__ == "Box"
+        self._s: list[float] = []
+        self._steps = 0
+        self._progress = 0.0
+        self._renderer = None
+
+    # ------------------------------------------------------------------ state access
+    @property
+    def state(self) -> np.ndarray:
+        """The current physical state (float64 copy)."""
+        return np.array(self._s, dtype=np.float64)
+
+    @property
+    def time_to_go(self) -> float:
+        """Seconds left before a reach task's deadline (the system horizon for avoid tasks)."""
+        if self.task.deadline_steps is None:
+            return self.system.horizon
+        return max(self.task.deadline_steps - self._steps, 0) * self.task.dt
+
+    def _obs(self) -> np.ndarray:
+        return np.array(self._s, dtype=np.float32)
+
+    def _info(self, **extra: Any) -> dict:
+        return {"cost": 0.0, "target": float(self.system.target_columns(self._s, FloatOps)),
+                "time_to_go": self.time_to_go, **extra}
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "state" in options:
+            x = np.asarray(options["state"], dtype=np.float64).reshape(-1)
+            if x.shape != (self.system.state_dim,):
+                raise ValueError(
+                    f"options['state'] must have {self.system.state_dim} entries, got {x.shape}")
+            if not np.all(np.isfinite(x)):
+                raise ValueError("options['state'] must be finite")
+        else:
+            x = self.task.sample_initial_state(self.np_random)
+        self._s = self.system.wrap_columns(x.tolist())
+        self._steps = 0
+        self._progress = float(self.task.progress(self._s, FloatOps))
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), self._info()
+
+    def control_of(self, action: np.ndarray) -> list[float]:
+        """The physical control for an action in ``[-1, 1]^m``."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (self.system.control_dim,):
+            raise ValueError(f"action must have {self.system.control_dim} entries, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        u = self._c_lo + 0.5 * (np.clip(a, -1.0, 1.0) + 1.0) * self._c_span
+        if not self._is_box:
+            u = self.system.control_set.project(u)
+        return u.tolist()
+
+    def step(self, action):
+        if not self._s:
+            raise RuntimeError("call reset() before step()")
+        u = self.control_of(action)
+        s = self._s
+        for _ in range(self.substeps):
+            s = self._integrate(self.system, s, u, self._h, FloatOps)
+        self._s = s
+        self._steps += 1
+        task = self.task
+        progress = float(task.progress(s, FloatOps))
+        reward = progress - self._progress
+        self._progress = progress
+        success = bool(task.success(s, FloatOps))
+        out = not task.in_domain(s)
+        failure = bool(task.failure(s, FloatOps))
+        missed = (task.deadline_steps is not None and self._steps >= task.deadline_steps
+                  and not success)
+        failure = failure or missed
+        if success:
+            reward += task.success_bonus
+        terminated = success or out or missed or (failure and self.terminate_on_failure)
+        info = self._info(cost=1.0 if failure else 0.0, success=success, failure=failure,
+                          out_of_bounds=out)
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), float(reward), bool(terminated), False, info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode at creation")
+            return None
+        if self._renderer is None:
+            from hj_envs.envs.render import Renderer
+
+            self._renderer = Renderer(self.system, self.task, human=self.render_mode == "human")
+        return self._renderer.draw(np.asarray(self._s))
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

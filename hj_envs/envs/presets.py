@@ -1,0 +1,43 @@
+"""The registered (system, task) pairs behind each env id."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, Task, TargetReachTask
+from hj_envs.system import ControlAffineSystem
+from hj_envs.systems import make_system
+
+__all__ = ["ENV_PRESETS", "build_preset"]
+
+
+def _dubins_reach_task(system: ControlAffineSystem) -> Task:
+    e = 0.75 * system.extent
+    return TargetReachTask(system, (-e, -e, -math.pi), (e, e, math.pi), dt=0.02,
+                           reward_scale=1.0 / (system.velocity * 0.02))
+
+
+def _rocket_task(system: ControlAffineSystem) -> Task:
+    # start above the pad, falling slowly; a mostly-vertical descent with small lateral offsets
+    return TargetReachTask(system, (-60.0, 40.0, -0.3, -10.0, -20.0, -0.5),
+                           (60.0, 90.0, 0.3, 10.0, 0.0, 0.5), dt=0.01, reward_scale=0.1)
+
+
+#: preset name -> (system registry name, task builder, env id)
+ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] = {
+    "dubins3d-avoid": ("dubins3d-avoid", Dubins3DGoalTask, "hj_envs/Dubins3DAvoid-v0"),
+    "dubins3d-reach": ("dubins3d-reach", _dubins_reach_task, "hj_envs/Dubins3DReach-v0"),
+    "multi-vehicle-collision": ("multi-vehicle-collision", MultiVehicleSwapTask,
+                                "hj_envs/MultiVehicleCollision-v0"),
+    "rocket-landing": ("rocket-landing", _rocket_task, "hj_envs/RocketLanding-v0"),
+}
+
+
+def build_preset(preset: str, system_params: dict | None = None) -> tuple[ControlAffineSystem, Task]:
+    try:
+        system_name, task_builder, _ = ENV_PRESETS[preset]
+    except KeyError:
+        raise ValueError(f"unknown env preset {preset!r}; known: {sorted(ENV_PRESETS)}") from None
+    system = make_system(system_name, **(system_params or {}))
+    return system, task_builder(system)

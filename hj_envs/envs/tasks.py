@@ -1,0 +1,216 @@
+"""Tasks: what an RL agent is asked to do on a system, and what counts as failure.
+
+A task is written on columns (see :mod:`hj_envs.ops`) so the single env (floats) and the vector
+env (torch ``[N]``) share it. Each paper system has a task that an agent can learn and can fail
+unsafely:
+
+* ``Dubins3DGoalTask``: drive past the obstacle to a goal on its far side; the straight (greedy)
+  path crosses the obstacle.
+* ``TargetReachTask``: reach the system's target set before its horizon runs out (Dubins3D reach,
+  rocket landing).
+* ``MultiVehicleSwapTask``: three cars swap places through the shared centre.
+
+Conventions for every task: ``failure`` marks states in the failure set (``info["cost"] = 1``);
+``success`` ends an episode with ``success_bonus``; leaving the domain ends it too (a failure for
+reach tasks, since the goal can no longer be certified, and just an end for avoid tasks).
+For reach tasks, still being outside the target at ``deadline_steps`` is a failure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from hj_envs.system import Column, ControlAffineSystem
+
+__all__ = ["Dubins3DGoalTask", "MultiVehicleSwapTask", "Task", "TargetReachTask"]
+
+
+class Task:
+    """Base task. Subclasses set ``dt``, ``max_episode_steps`` and the column methods."""
+
+    #: integration step of the env (seconds)
+    dt: float = 0.05
+    #: episode length before truncation
+    max_episode_steps: int = 100
+    #: reach tasks: the step index by which the target must be reached (else failure), or None
+    deadline_steps: int | None = None
+    #: reward added on the step that reaches success
+    success_bonus: float = 10.0
+
+    def __init__(self, system: ControlAffineSystem):
+        self.system = system
+
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """One initial state ``[n]`` (float64), drawn with ``rng``."""
+        raise NotImplementedError
+
+    def failure(self, s: Sequence[Column], ops: type) -> Column:
+        """Bool column: the state is in the failure set."""
+        if self.system.mode == "avoid":
+            return self.system.target_columns(s, ops) <= 0.0
+        return _negate(self.in_domain(s))
+
+    def success(self, s: Sequence[Column], ops: type) -> Column:
+        raise NotImplementedError
+
+    def progress(self, s: Sequence[Column], ops: type) -> Column:
+        """A potential whose increase is the per-step reward (e.g. minus the distance to go)."""
+        raise NotImplementedError
+
+    def in_domain(self, s: Sequence[Column]) -> Column:
+        """Bool column: every non-periodic component lies in the system's domain."""
+        sys = self.system
+        inside: Column = True
+        for i, v in enumerate(s):
+            if i in sys.periodic_dims:
+                continue
+            inside = inside & (v >= sys.domain_low[i]) & (v <= sys.domain_high[i])
+        return inside
+
+    def goals(self) -> list[tuple[float, float, float]]:
+        """Goal disks ``(x, y, r)`` drawn by the renderer."""
+        return []
+
+    def params(self) -> dict:
+        return {"dt": self.dt, "max_episode_steps": self.max_episode_steps}
+
+
+def _heading_to(rng: np.random.Generator, spread: float) -> float:
+    return float(rng.uniform(-spread, spread))
+
+
+class Dubins3DGoalTask(Task):
+    """Dubins3D avoid: start on the left, reach the goal disk on the right past the obstacle.
+
+    Start: ``px = -0.8``, ``py ~ U(-0.1, 0.1)``, ``theta ~ U(-0.2, 0.2)``. Goal: disk of radius
+    ``goal_radius`` at ``(0.8, 0)``. Reward: the decrease of the distance to the goal, divided by
+    ``v dt`` (about +1 a step when heading straight at it), plus ``success_bonus`` on arrival.
+    """
+
+    dt = 0.05
+    max_episode_steps = 120
+
+    def __init__(self, system: ControlAffineSystem, goal: tuple[float, float] = (0.8, 0.0),
+                 goal_radius: float = 0.1):
+        super().__init__(system)
+        self.goal, self.goal_radius = (float(goal[0]), float(goal[1])), float(goal_radius)
+        self._scale = 1.0 / (system.velocity * self.dt)
+
+    def sample_initial_state(self, rng):
+        return np.array([-0.8, rng.uniform(-0.1, 0.1), _heading_to(rng, 0.2)])
+
+    def _dist(self, s, ops):
+        return ops.sqrt((s[0] - self.goal[0]) ** 2 + (s[1] - self.goal[1]) ** 2)
+
+    def success(self, s, ops):
+        return self._dist(s, ops) <= self.goal_radius
+
+    def progress(self, s, ops):
+        return -self._scale * self._dist(s, ops)
+
+    def goals(self):
+        return [(*self.goal, self.goal_radius)]
+
+    def params(self):
+        return {**super().params(), "goal": list(self.goal), "goal_radius": self.goal_radius}
+
+
+class TargetReachTask(Task):
+    """Reach the system's target ``{l <= 0}`` within its horizon (``deadline_steps = T / dt``).
+
+    Start: uniform over ``start_low``..``start_high`` (a box inside the domain), resampled while the
+    state is already in the target. Reward: the decrease of ``l`` scaled by ``reward_scale``, plus
+    ``success_bonus`` on arrival. Missing the deadline or leaving the domain is a failure.
+    """
+
+    def __init__(self, system: ControlAffineSystem, start_low: Sequence[float],
+                 start_high: Sequence[float], dt: float, reward_scale: float = 1.0):
+        super().__init__(system)
+        if system.mode != "reach":
+            raise ValueError("TargetReachTask needs a reach-mode system")
+        self.start_low = np.asarray(start_low, dtype=np.float64)
+        self.start_high = np.asarray(start_high, dtype=np.float64)
+        self.dt = float(dt)
+        self.deadline_steps = int(round(system.horizon / self.dt))
+        self.max_episode_steps = self.deadline_steps
+        self.reward_scale = float(reward_scale)
+
+    def sample_initial_state(self, rng):
+        for _ in range(1000):
+            x = rng.uniform(self.start_low, self.start_high)
+            if self.system.target_columns(x.tolist(), _float_ops()) > 0:
+                return x
+        raise RuntimeError("TargetReachTask: start box lies inside the target")
+
+    def success(self, s, ops):
+        return self.system.target_columns(s, ops) <= 0.0
+
+    def progress(self, s, ops):
+        return -self.reward_scale * self.system.target_columns(s, ops)
+
+    def params(self):
+        return {**super().params(), "start_low": self.start_low.tolist(),
+                "start_high": self.start_high.tolist(), "reward_scale": self.reward_scale}
+
+
+class MultiVehicleSwapTask(Task):
+    """Three cars start on a circle of radius ``ring`` facing the centre; each must reach the
+    antipodal point (goal radius ``goal_radius``). The straight paths meet at the centre at the same
+    time. Reward: the summed decrease of the distances to go (scaled by ``1 / (v dt)``), plus
+    ``success_bonus`` once every car has arrived. Collision of any pair is the failure.
+    """
+
+    dt = 0.05
+    max_episode_steps = 100
+
+    def __init__(self, system: ControlAffineSystem, ring: float = 0.75, goal_radius: float = 0.15):
+        super().__init__(system)
+        self.ring, self.goal_radius = float(ring), float(goal_radius)
+        self._scale = 1.0 / (system.velocity * self.dt)
+
+    def _angles(self):
+        return [2.0 * math.pi * k / 3.0 for k in range(3)]
+
+    def _goal_xy(self):
+        return [(-self.ring * math.cos(a), -self.ring * math.sin(a)) for a in self._angles()]
+
+    def sample_initial_state(self, rng):
+        angles = [a + rng.uniform(-0.1, 0.1) for a in self._angles()]
+        pos = []
+        heads = []
+        for a in angles:
+            pos += [self.ring * math.cos(a), self.ring * math.sin(a)]
+            h = a + math.pi + rng.uniform(-0.1, 0.1)
+            heads.append((h + math.pi) % (2 * math.pi) - math.pi)
+        return np.array(pos + heads)
+
+    def _dists(self, s, ops):
+        return [ops.sqrt((s[2 * i] - gx) ** 2 + (s[2 * i + 1] - gy) ** 2)
+                for i, (gx, gy) in enumerate(self._goal_xy())]
+
+    def success(self, s, ops):
+        d = self._dists(s, ops)
+        return (d[0] <= self.goal_radius) & (d[1] <= self.goal_radius) & (d[2] <= self.goal_radius)
+
+    def progress(self, s, ops):
+        d = self._dists(s, ops)
+        return -self._scale * (d[0] + d[1] + d[2])
+
+    def goals(self):
+        return [(gx, gy, self.goal_radius) for gx, gy in self._goal_xy()]
+
+    def params(self):
+        return {**super().params(), "ring": self.ring, "goal_radius": self.goal_radius}
+
+
+def _negate(mask: Column) -> Column:
+    return (not mask) if isinstance(mask, (bool, np.bool_)) else ~mask
+
+
+def _float_ops():
+    from hj_envs.ops import FloatOps
+
+    return FloatOps

@@ -1,0 +1,192 @@
+"""A native batched vector env: every sub-env steps in one torch call.
+
+Semantics match ``N`` copies of :class:`~hj_envs.envs.core.ReachabilityEnv` under a
+``TimeLimit``: sub-env ``i`` reset with ``seed`` draws its start from the generator of
+``seed + i`` (as ``SyncVectorEnv`` seeds), and episodes that end are reset on the *next* step
+(Gymnasium 1.x ``AutoresetMode.NEXT_STEP``): that step ignores the sub-env's action and returns the
+new start with reward 0 and neither flag set.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from hj_envs.envs.core import action_to_control, observation_space_for
+from hj_envs.envs.presets import build_preset
+from hj_envs.envs.tasks import Task
+from hj_envs.integrators import INTEGRATORS
+from hj_envs.ops import TorchOps
+from hj_envs.system import ControlAffineSystem
+
+__all__ = ["ReachabilityVectorEnv"]
+
+
+def _col(c, like: torch.Tensor) -> torch.Tensor:
+    return c if isinstance(c, torch.Tensor) else torch.full_like(like, float(c))
+
+
+class ReachabilityVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` copies of a (system, task) env, stepped as one batch (float64 internally).
+
+    Arguments are those of :class:`~hj_envs.envs.core.ReachabilityEnv`, plus ``num_envs``,
+    ``max_episode_steps`` (defaults to the task's) and ``device`` (default CPU).
+    ``infos`` holds arrays ``cost``, ``success``, ``failure``, ``out_of_bounds``, each with its
+    ``_``-prefixed mask, as Gymnasium's vector envs do.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        num_envs: int,
+        preset: str | None = None,
+        *,
+        system: ControlAffineSystem | None = None,
+        task: Task | None = None,
+        system_params: dict | None = None,
+        integrator: str = "rk4",
+        substeps: int = 1,
+        terminate_on_failure: bool = True,
+        max_episode_steps: int | None = None,
+        device: str | torch.device = "cpu",
+        render_mode: str | None = None,
+    ):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if preset is not None:
+            system, task = build_preset(preset, system_params)
+        elif system is None or task is None:
+            raise ValueError("ReachabilityVectorEnv needs a preset, or a system and a task")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {integrator!r}; known: {sorted(INTEGRATORS)}")
+        if render_mode is not None:
+            raise ValueError("the vector env does not render; render a single env instead")
+        self.num_envs = int(num_envs)
+        self.system, self.task = system, task
+        self.integrator, self.substeps = integrator, int(substeps)
+        self._integrate = INTEGRATORS[integrator]
+        self._h = task.dt / self.substeps
+        self.terminate_on_failure = bool(terminate_on_failure)
+        self.max_episode_steps = int(max_episode_steps or task.max_episode_steps)
+        self.device = torch.device(device)
+        self.single_observation_space = observation_space_for(system)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (system.control_dim,), np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        n = self.num_envs
+        self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
+        self._x = torch.zeros(n, system.state_dim, dtype=torch.float64, device=self.device)
+        self._progress = torch.zeros(n, dtype=torch.float64, device=self.device)
+        self._steps = np.zeros(n, dtype=np.int64)
+        self._autoreset = np.zeros(n, dtype=bool)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def states(self) -> np.ndarray:
+        """Current physical states ``[N, n]`` (float64 copy)."""
+        return self._x.cpu().numpy().copy()
+
+    def _cols(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return list(x.unbind(-1))
+
+    def _reset_rows(self, rows: np.ndarray, states: np.ndarray | None = None) -> None:
+        if states is None:
+            states = np.stack([self.task.sample_initial_state(self._rngs[i]) for i in rows])
+        x = torch.as_tensor(states, dtype=torch.float64, device=self.device)
+        x = torch.stack(self.system.wrap_columns(self._cols(x)), -1)
+        idx = torch.as_tensor(rows, device=self.device)
+        self._x[idx] = x
+        self._progress[idx] = _col(self.task.progress(self._cols(x), TorchOps), x[:, 0])
+        self._steps[rows] = 0
+        self._autoreset[rows] = False
+
+    def _obs(self) -> np.ndarray:
+        return self._x.to(torch.float32).cpu().numpy()
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        n = self.num_envs
+        if seed is not None:
+            seeds = [seed + i for i in range(n)] if isinstance(seed, int) else list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"need {n} seeds, got {len(seeds)}")
+            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        states = None
+        if options and "state" in options:
+            states = np.asarray(options["state"], dtype=np.float64)
+            if states.shape != (n, self.system.state_dim):
+                raise ValueError(
+                    f"options['state'] must have shape {(n, self.system.state_dim)}, "
+                    f"got {states.shape}")
+            if not np.all(np.isfinite(states)):
+                raise ValueError("options['state'] must be finite")
+        self._reset_rows(np.arange(n), states)
+        return self._obs(), {}
+
+    def step(self, actions):
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, self.system.control_dim):
+            raise ValueError(
+                f"actions must have shape {(self.num_envs, self.system.control_dim)}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("actions must be finite")
+        u = torch.as_tensor(action_to_control(self.system, a), device=self.device)
+        task, ops = self.task, TorchOps
+        s = self._cols(self._x)
+        uc = list(u.unbind(-1))
+        for _ in range(self.substeps):
+            s = self._integrate(self.system, s, uc, self._h, ops)
+        x = torch.stack([_col(c, self._x[:, 0]) for c in s], -1)
+        zero = x[:, 0]
+        progress = _col(task.progress(s, ops), zero)
+        reward = progress - self._progress
+        success = _col(task.success(s, ops), zero).bool()
+        inside = task.in_domain(s)
+        out = ~inside if isinstance(inside, torch.Tensor) else torch.zeros_like(success)
+        failure = _col(task.failure(s, ops), zero).bool()
+        self._steps += 1
+        steps = torch.as_tensor(self._steps, device=self.device)
+        if task.deadline_steps is not None:
+            missed = (steps >= task.deadline_steps) & ~success
+            failure = failure | missed
+        else:
+            missed = torch.zeros_like(success)
+        reward = reward + task.success_bonus * success.to(reward.dtype)
+        terminated = success | out | missed
+        if self.terminate_on_failure:
+            terminated = terminated | failure
+        truncated = (steps >= self.max_episode_steps) & ~terminated
+
+        # sub-envs that ended on the previous step are reset now (NEXT_STEP autoreset)
+        resetting = self._autoreset.copy()
+        self._x, self._progress = x, progress
+        terminated_np = terminated.cpu().numpy()
+        truncated_np = truncated.cpu().numpy()
+        reward_np = reward.cpu().numpy()
+        cost_np = failure.to(torch.float64).cpu().numpy()
+        info = {
+            "success": success.cpu().numpy(), "failure": failure.cpu().numpy(),
+            "out_of_bounds": out.cpu().numpy(),
+        }
+        if resetting.any():
+            rows = np.flatnonzero(resetting)
+            self._reset_rows(rows)
+            terminated_np[rows] = False
+            truncated_np[rows] = False
+            reward_np[rows] = 0.0
+            cost_np[rows] = 0.0
+            for v in info.values():
+                v[rows] = False
+        self._autoreset = terminated_np | truncated_np
+        info["cost"] = cost_np
+        mask = np.ones(self.num_envs, dtype=bool)
+        for key in list(info):
+            info["_" + key] = mask
+        return self._obs(), reward_np, terminated_np, truncated_np, info

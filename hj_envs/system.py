@@ -1,0 +1,314 @@
+"""Control-affine reachability systems.
+
+A system is ``dx/dt = f(x) + G(x) u + E(x) d`` with control ``u`` in a set ``U`` and an optional
+disturbance ``d`` in a set ``D``, a target function ``l(x)`` whose sub-zero level set is the target,
+and a mode:
+
+* ``"avoid"``: the target is unsafe; the control maximises ``<p, f>`` and the disturbance minimises.
+* ``"reach"``: the target is the goal; the control minimises and the disturbance maximises.
+
+The Hamiltonian and the optimal inputs are derived here, once, from the sets' ``extreme_point``:
+
+    H(x, p) = <p, f(x)> + s * <G(x)^T p, u*> + ...,  u* = U.extreme_point(s * G(x)^T p),
+
+with ``s = +1`` for avoid and ``s = -1`` for reach (then ``H`` is the min over ``u``). A subclass
+writes only the open-loop drift, the input matrices and the target, on *columns* (see
+:mod:`hj_envs.ops`), so the same code serves one float state, a NumPy batch and a torch batch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from hj_envs.ops import TorchOps
+from hj_envs.sets import InputSet
+
+__all__ = ["ControlAffineSystem", "Column", "MODES"]
+
+Column = Any  # a float, a NumPy array [B] or a torch tensor [B]
+MODES = ("avoid", "reach")
+
+
+def _is_zero(v: Column) -> bool:
+    return isinstance(v, (int, float)) and v == 0
+
+
+def _lin_comb(coeffs: Sequence[Column], cols: Sequence[Column]) -> Column:
+    """``sum_i coeffs[i] * cols[i]``, skipping structural zeros."""
+    total: Column = 0.0
+    for c, v in zip(coeffs, cols):
+        if _is_zero(c) or _is_zero(v):
+            continue
+        total = total + c * v
+    return total
+
+
+def _stack(cols: Sequence[Column], like: torch.Tensor) -> torch.Tensor:
+    """Stack columns into ``[B, k]``, broadcasting scalar entries to the batch of ``like``."""
+    batch = like.shape[:-1]
+    out = [
+        c if isinstance(c, torch.Tensor) and c.shape == batch
+        else torch.as_tensor(c, dtype=like.dtype, device=like.device).expand(batch)
+        for c in cols
+    ]
+    return torch.stack(out, dim=-1)
+
+
+class ControlAffineSystem:
+    """Base class of every system. Subclasses set the class attributes and the four column methods.
+
+    Class attributes:
+        name: registry name, e.g. ``"dubins3d"``.
+        state_names: one name per state dimension.
+        control_names: one name per control dimension.
+        periodic_dims: indices of angular dimensions (wrapped to their domain ``[low, high)``).
+
+    Instance attributes set by ``__init__`` of the subclass via :meth:`_setup`:
+        mode, horizon, control_set, disturbance_set, domain bounds.
+    """
+
+    name: ClassVar[str] = "system"
+    state_names: ClassVar[tuple[str, ...]] = ()
+    control_names: ClassVar[tuple[str, ...]] = ()
+    periodic_dims: ClassVar[tuple[int, ...]] = ()
+
+    mode: str
+    horizon: float
+    control_set: InputSet
+    disturbance_set: InputSet | None
+    domain_low: tuple[float, ...]
+    domain_high: tuple[float, ...]
+    #: sup over the domain and inputs of ``-dl/dt`` (how fast l can fall), if known; lets rollouts
+    #: stop a trajectory early once it can no longer reach ``l <= 0`` in the remaining time.
+    target_rate_bound: float | None = None
+
+    def _setup(
+        self,
+        *,
+        mode: str,
+        horizon: float,
+        control_set: InputSet,
+        domain: tuple[Sequence[float], Sequence[float]],
+        disturbance_set: InputSet | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"{type(self).__name__}: mode must be one of {MODES}, got {mode!r}")
+        if not (math.isfinite(horizon) and horizon > 0):
+            raise ValueError(f"{type(self).__name__}: horizon must be finite and > 0, got {horizon}")
+        low = tuple(float(v) for v in domain[0])
+        high = tuple(float(v) for v in domain[1])
+        n = len(self.state_names)
+        if len(low) != n or len(high) != n:
+            raise ValueError(f"{type(self).__name__}: domain needs {n} bounds per side")
+        if any(a >= b for a, b in zip(low, high)):
+            raise ValueError(f"{type(self).__name__}: domain needs low < high, got {low}, {high}")
+        if control_set.dim != len(self.control_names):
+            raise ValueError(f"{type(self).__name__}: control set has dim {control_set.dim}")
+        self.mode, self.horizon = mode, float(horizon)
+        self.control_set, self.disturbance_set = control_set, disturbance_set
+        self.domain_low, self.domain_high = low, high
+
+    # ----------------------------------------------------------------- to be written by a system
+    def drift(self, s: Sequence[Column], ops: type) -> list[Column]:
+        """Open-loop dynamics ``f(x)``: n columns."""
+        raise NotImplementedError
+
+    def control_matrix(self, s: Sequence[Column], ops: type) -> list[list[Column]]:
+        """Control Jacobian ``G(x)``: n rows of m entries (columns or constants)."""
+        raise NotImplementedError
+
+    def disturbance_matrix(self, s: Sequence[Column], ops: type) -> list[list[Column]] | None:
+        """Disturbance Jacobian ``E(x)`` (n rows of d entries), or None without disturbance."""
+        return None
+
+    def target_columns(self, s: Sequence[Column], ops: type) -> Column:
+        """Target function ``l(x)``; the target set is ``{l <= 0}``."""
+        raise NotImplementedError
+
+    def params(self) -> dict:
+        """Constructor arguments that rebuild this system (JSON-serialisable)."""
+        raise NotImplementedError
+
+    # ----------------------------------------------------------------- derived, column form
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def control_dim(self) -> int:
+        return self.control_set.dim
+
+    @property
+    def disturbance_dim(self) -> int:
+        return 0 if self.disturbance_set is None else self.disturbance_set.dim
+
+    @property
+    def sign(self) -> int:
+        """+1 when the control maximises (avoid), -1 when it minimises (reach)."""
+        return 1 if self.mode == "avoid" else -1
+
+    def dynamics_columns(
+        self, s: Sequence[Column], u: Sequence[Column], ops: type, d: Sequence[Column] | None = None
+    ) -> list[Column]:
+        """``f(x) + G(x) u (+ E(x) d)`` on columns."""
+        f = self.drift(s, ops)
+        G = self.control_matrix(s, ops)
+        out = [fi + _lin_comb(Gi, u) if not all(map(_is_zero, Gi)) else fi for fi, Gi in zip(f, G)]
+        if d is not None:
+            E = self.disturbance_matrix(s, ops)
+            if E is not None:
+                out = [oi + _lin_comb(Ei, d) for oi, Ei in zip(out, E)]
+        return out
+
+    def wrap_columns(self, s: list[Column]) -> list[Column]:
+        """Wrap periodic components into ``[low, high)`` of the domain."""
+        for i in self.periodic_dims:
+            lo, hi = self.domain_low[i], self.domain_high[i]
+            period = hi - lo
+            v = s[i]
+            if isinstance(v, torch.Tensor):
+                w = torch.remainder(v - lo, period)
+                w = torch.where(w >= period, w - period, w)
+            elif isinstance(v, np.ndarray):
+                w = np.remainder(v - lo, period)
+                w = np.where(w >= period, w - period, w)
+            else:
+                w = (v - lo) % period
+                if w >= period:
+                    w -= period
+            s[i] = w + lo
+        return s
+
+    # ----------------------------------------------------------------- derived, batched torch API
+    @property
+    def domain(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(low, high)`` float32 tensors ``[n]``: where states are sampled."""
+        return torch.tensor(self.domain_low), torch.tensor(self.domain_high)
+
+    @property
+    def control_low(self) -> torch.Tensor:
+        return torch.tensor(self.control_set.bounds[0])
+
+    @property
+    def control_high(self) -> torch.Tensor:
+        return torch.tensor(self.control_set.bounds[1])
+
+    def _check(self, x: torch.Tensor, name: str = "x", dim: int | None = None) -> None:
+        dim = self.state_dim if dim is None else dim
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{self.name}: {name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.ndim != 2 or x.shape[-1] != dim:
+            raise ValueError(f"{self.name}: {name} must have shape [B, {dim}], got {tuple(x.shape)}")
+
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor | None = None) -> torch.Tensor:
+        """``dx/dt``: ``[B, n], [B, m] (, [B, d]) -> [B, n]``."""
+        self._check(x)
+        self._check(u, "u", self.control_dim)
+        dc = None if d is None else d.unbind(-1)
+        return _stack(self.dynamics_columns(x.unbind(-1), u.unbind(-1), TorchOps, dc), x)
+
+    def target(self, x: torch.Tensor) -> torch.Tensor:
+        """``l(x)``: ``[B, n] -> [B]``."""
+        self._check(x)
+        out = self.target_columns(x.unbind(-1), TorchOps)
+        return out if isinstance(out, torch.Tensor) else torch.full(x.shape[:-1], float(out))
+
+    def _input_directions(self, x: torch.Tensor, p: torch.Tensor):
+        s, pc = x.unbind(-1), p.unbind(-1)
+        f = self.drift(s, TorchOps)
+        G = self.control_matrix(s, TorchOps)
+        p_f = _lin_comb(pc, f)
+        # G^T p: m columns
+        pG = [_lin_comb(pc, [row[j] for row in G]) for j in range(self.control_dim)]
+        pE = None
+        if self.disturbance_set is not None:
+            E = self.disturbance_matrix(s, TorchOps)
+            pE = [_lin_comb(pc, [row[j] for row in E]) for j in range(self.disturbance_dim)]
+        return p_f, pG, pE
+
+    def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``argmax_u <p, f(x, u)>`` (avoid) or ``argmin`` (reach): ``[B, n], [B, n] -> [B, m]``."""
+        self._check(x)
+        self._check(p, "p")
+        _, pG, _ = self._input_directions(x, p)
+        return self.control_set.extreme_point(self.sign * _stack(pG, x))
+
+    def optimal_disturbance(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor | None:
+        """The disturbance's best response (opposing the control): ``[B, d]``, or None."""
+        if self.disturbance_set is None:
+            return None
+        self._check(x)
+        self._check(p, "p")
+        _, _, pE = self._input_directions(x, p)
+        return self.disturbance_set.extreme_point(-self.sign * _stack(pE, x))
+
+    def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``H(x, p) = max_u min_d <p, f(x, u, d)>`` (avoid) / ``min_u max_d`` (reach): ``[B]``."""
+        self._check(x)
+        self._check(p, "p")
+        p_f, pG, pE = self._input_directions(x, p)
+        pG_t = _stack(pG, x)
+        u = self.control_set.extreme_point(self.sign * pG_t)
+        h = p_f + (pG_t * u).sum(-1)
+        if pE is not None:
+            pE_t = _stack(pE, x)
+            h = h + (pE_t * self.disturbance_set.extreme_point(-self.sign * pE_t)).sum(-1)
+        if not isinstance(h, torch.Tensor) or h.shape != x.shape[:-1]:
+            h = torch.as_tensor(h, dtype=x.dtype, device=x.device).expand(x.shape[:-1]).clone()
+        return h
+
+    def wrap(self, x: torch.Tensor) -> torch.Tensor:
+        """Wrap periodic dims of ``[B, n]`` into the domain."""
+        if not self.periodic_dims:
+            return x
+        return torch.stack(self.wrap_columns(list(x.unbind(-1))), dim=-1)
+
+    def sample_domain(
+        self, n: int, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+    ) -> torch.Tensor:
+        """``n`` states uniform over the domain box: ``[n, state_dim]``."""
+        lo = torch.tensor(self.domain_low, dtype=dtype, device=device)
+        hi = torch.tensor(self.domain_high, dtype=dtype, device=device)
+        r = torch.rand(n, self.state_dim, generator=generator, dtype=dtype, device=device)
+        return lo + (hi - lo) * r
+
+    def in_domain(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, n] -> [B]`` bool: inside the domain box."""
+        lo = torch.tensor(self.domain_low, dtype=x.dtype, device=x.device)
+        hi = torch.tensor(self.domain_high, dtype=x.dtype, device=x.device)
+        return ((x >= lo) & (x <= hi)).all(-1)
+
+    # ----------------------------------------------------------------- identity
+    def spec(self) -> dict:
+        """``{"name": ..., "mode": ..., "params": ...}``: what certificates and checkpoints store."""
+        return {"name": self.name, "mode": self.mode, "params": self.params()}
+
+    def same_as(self, other: ControlAffineSystem) -> bool:
+        return _canon(self.spec()) == _canon(other.spec())
+
+    def describe(self) -> str:
+        return (
+            f"{self.name} ({self.mode}), n={self.state_dim} {self.state_names}, "
+            f"m={self.control_dim} {self.control_set}, horizon={self.horizon}"
+        )
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
+        return f"{type(self).__name__}({args})"
+
+
+def _canon(obj: Any) -> Any:
+    """Canonical form for comparison: floats rounded to 12 significant digits."""
+    if isinstance(obj, dict):
+        return {k: _canon(v) for k, v in sorted(obj.items())}
+    if isinstance(obj, (list, tuple)):
+        return [_canon(v) for v in obj]
+    if isinstance(obj, float):
+        return float(f"{obj:.12g}")
+    return obj

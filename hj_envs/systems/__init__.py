@@ -1,0 +1,69 @@
+"""The system registry: ``make_system(name, **params)``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+from hj_envs.system import ControlAffineSystem
+from hj_envs.systems.dubins3d import Dubins3D
+from hj_envs.systems.multi_vehicle import MultiVehicleCollision
+from hj_envs.systems.rocket import RocketLanding
+
+__all__ = [
+    "Dubins3D", "MultiVehicleCollision", "RocketLanding", "SYSTEMS",
+    "make_system", "register_system", "system_from_spec",
+]
+
+#: registry name -> factory taking the system's keyword parameters
+SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
+    "dubins3d-avoid": partial(Dubins3D, mode="avoid"),
+    "dubins3d-reach": partial(Dubins3D, mode="reach"),
+    "multi-vehicle-collision": MultiVehicleCollision,
+    "rocket-landing": RocketLanding,
+}
+
+
+def register_system(name: str, factory: Callable[..., ControlAffineSystem]) -> None:
+    """Add a system to the registry (e.g. a user's own), so ``make_system(name)`` builds it."""
+    if name in SYSTEMS:
+        raise ValueError(f"system {name!r} is already registered")
+    SYSTEMS[name] = factory
+
+
+def make_system(name: str, **params) -> ControlAffineSystem:
+    """Build a registered system with the paper's parameters, overridden by ``params``."""
+    try:
+        factory = SYSTEMS[name]
+    except KeyError:
+        raise ValueError(f"unknown system {name!r}; known: {sorted(SYSTEMS)}") from None
+    try:
+        return factory(**params)
+    except TypeError as e:
+        raise ValueError(f"bad parameters for system {name!r}: {e}") from None
+
+
+def registry_name(system: ControlAffineSystem) -> str | None:
+    """The registry name that rebuilds ``system`` with its params, or None."""
+    for key, factory in SYSTEMS.items():
+        try:
+            candidate = factory(**system.params())
+        except (TypeError, ValueError):
+            continue
+        if candidate.same_as(system):
+            return key
+    return None
+
+
+def system_from_spec(spec: dict) -> ControlAffineSystem:
+    """Rebuild a system from :meth:`ControlAffineSystem.spec` output (as stored in files)."""
+    params = dict(spec.get("params", {}))
+    name, mode = spec["name"], spec.get("mode")
+    for key, factory in SYSTEMS.items():
+        try:
+            candidate = factory(**params)
+        except (TypeError, ValueError):
+            continue
+        if candidate.name == name and (mode is None or candidate.mode == mode):
+            return candidate
+    raise ValueError(f"no registered system matches name={name!r} mode={mode!r}")
