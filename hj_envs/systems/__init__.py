@@ -9,10 +9,12 @@ from hj_envs.system import ControlAffineSystem
 from hj_envs.systems.dubins3d import Dubins3D
 from hj_envs.systems.multi_vehicle import MultiVehicleCollision
 from hj_envs.systems.rocket import RocketLanding
+from hj_envs.systems.single_integrator import SingleIntegrator, analytic_value_function
 
 __all__ = [
     "Dubins3D", "MultiVehicleCollision", "RocketLanding", "SYSTEMS",
-    "make_system", "register_system", "system_from_spec",
+    "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
+    "system_from_spec",
 ]
 
 #: registry name -> factory taking the system's keyword parameters
@@ -21,6 +23,7 @@ SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
     "dubins3d-reach": partial(Dubins3D, mode="reach"),
     "multi-vehicle-collision": MultiVehicleCollision,
     "rocket-landing": RocketLanding,
+    "single-integrator": SingleIntegrator,
 }
 
 
