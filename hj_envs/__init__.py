@@ -9,7 +9,12 @@ from hj_envs.integrators import euler_step, rk4_step, step, step_tensor
 from hj_envs.sets import Ball, Box, InputSet
 from hj_envs.system import ControlAffineSystem
 from hj_envs.systems import (
-    SYSTEMS, Dubins3D, MultiVehicleCollision, RocketLanding, make_system, register_system,
+    SYSTEMS,
+    Dubins3D,
+    MultiVehicleCollision,
+    RocketLanding,
+    make_system,
+    register_system,
     system_from_spec,
 )
 from hj_envs.value import AnalyticValueFunction, ShiftedValueFunction, ValueFunction

@@ -2,7 +2,7 @@
 
 from hj_envs.envs.core import ReachabilityEnv
 from hj_envs.envs.presets import ENV_PRESETS, build_preset
-from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, Task, TargetReachTask
+from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, TargetReachTask, Task
 from hj_envs.envs.vector import ReachabilityVectorEnv
 
 __all__ = [

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, Task, TargetReachTask
+from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, TargetReachTask, Task
 from hj_envs.system import ControlAffineSystem
 from hj_envs.systems import make_system
 

@@ -162,7 +162,7 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         terminated = success | out | missed
         if self.terminate_on_failure:
             terminated = terminated | failure
-        truncated = (steps >= self.max_episode_steps) & ~terminated
+        truncated = steps >= self.max_episode_steps  # as gymnasium.wrappers.TimeLimit
 
         # sub-envs that ended on the previous step are reset now (NEXT_STEP autoreset)
         resetting = self._autoreset.copy()

@@ -62,7 +62,7 @@ def system_from_spec(spec: dict) -> ControlAffineSystem:
     """Rebuild a system from :meth:`ControlAffineSystem.spec` output (as stored in files)."""
     params = dict(spec.get("params", {}))
     name, mode = spec["name"], spec.get("mode")
-    for key, factory in SYSTEMS.items():
+    for factory in SYSTEMS.values():
         try:
             candidate = factory(**params)
         except (TypeError, ValueError):
