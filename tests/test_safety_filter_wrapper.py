@@ -1,0 +1,135 @@
+"""SafetyFilterWrapper on exact value functions: the filter must prevent every failure that the
+unfiltered agent commits, leave the agent alone far from the boundary, and run under SB3."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from hj_envs import ReachabilityEnv
+from hj_envs.envs import TargetReachTask, Task
+from hj_envs.systems import SingleIntegrator, analytic_value_function
+from safety_filter.wrapper import SafetyFilterWrapper, delta_from_certificate
+
+
+class ThroughTheDisk(Task):
+    """Start left of the disk at the origin; the goal is on its right."""
+
+    dt, max_episode_steps = 0.05, 60
+
+    def sample_initial_state(self, rng):
+        return np.array([-0.9, rng.uniform(-0.05, 0.05)])
+
+    def success(self, s, ops):
+        return s[0] >= 0.9
+
+    def progress(self, s, ops):
+        return s[0]
+
+
+def avoid_env():
+    system = SingleIntegrator(dim=2, mode="avoid", speed=1.0, radius=0.25)
+    return ReachabilityEnv(system=system, task=ThroughTheDisk(system)), system
+
+
+def run_episode(env, action, seed=0):
+    env.reset(seed=seed)
+    costs, active = [], []
+    for _ in range(200):
+        _, _, term, trunc, info = env.step(action)
+        costs.append(info["cost"])
+        active.append(info.get("filter_active", False))
+        if term or trunc:
+            break
+    return np.array(costs), np.array(active)
+
+
+def test_filter_prevents_collision_of_a_greedy_agent():
+    right = np.array([1.0, 0.0], dtype=np.float32)
+    env, system = avoid_env()
+    costs, _ = run_episode(env, right)
+    assert costs.sum() >= 1.0  # unfiltered, the greedy agent drives into the disk
+    env, system = avoid_env()
+    vf = analytic_value_function(system)
+    filtered = SafetyFilterWrapper(env, vf, certificate=0.0, margin=0.01)
+    for seed in range(5):
+        costs, active = run_episode(filtered, right, seed)
+        assert costs.sum() == 0.0
+        assert active.any() and not active[:5].any()  # far from the disk the agent acts
+        # the state never entered the certified set's complement {V <= 0}
+    assert filtered.interventions > 0
+
+
+def test_filter_keeps_reach_guarantee_under_a_random_agent():
+    system = SingleIntegrator(dim=2, mode="reach", speed=1.0, radius=0.25)
+    task = TargetReachTask(system, (-0.6, -0.6), (0.6, 0.6), dt=0.02)
+    vf = analytic_value_function(system)
+    rng = np.random.default_rng(0)
+    reached_unfiltered = reached_filtered = 0
+    for seed in range(10):
+        for filtered in (False, True):
+            env = ReachabilityEnv(system=system, task=task)
+            if filtered:
+                env = SafetyFilterWrapper(env, vf, certificate=0.0, margin=0.02)
+            env.reset(seed=seed)
+            x0 = torch.tensor(env.unwrapped.state[None])
+            assert vf.value(x0, system.horizon).item() < 0  # starts inside the reach set
+            for _ in range(task.deadline_steps):
+                _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+                if term or trunc:
+                    break
+            if filtered:
+                reached_filtered += info["success"]
+            else:
+                reached_unfiltered += info["success"]
+    assert reached_filtered == 10
+    assert reached_unfiltered < 10
+
+
+def test_certificate_forms_and_mismatches():
+    env, system = avoid_env()
+    vf = analytic_value_function(system)
+    assert delta_from_certificate(0.25) == 0.25
+    assert delta_from_certificate({"delta": -0.1, "converged": True}) == -0.1
+    with pytest.raises(ValueError, match="converge"):
+        delta_from_certificate({"delta": 0.1, "converged": False})
+    with pytest.raises(ValueError, match="another value function"):
+        delta_from_certificate({"delta": 0.1, "value_function": {"sha256": "00"}}, vf)
+    other = analytic_value_function(SingleIntegrator(dim=2, mode="reach"))
+    with pytest.raises(ValueError, match="value function is for"):
+        SafetyFilterWrapper(env, other, 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        SafetyFilterWrapper(env, vf, float("nan"))
+
+
+def test_safe_action_is_the_optimal_control():
+    env, system = avoid_env()
+    vf = analytic_value_function(system)
+    filtered = SafetyFilterWrapper(env, vf, 0.0)
+    filtered.reset(options={"state": [0.3, 0.4]})
+    a = filtered.safe_action()
+    # the avoid-optimal control moves straight away from the disk centre, at full speed
+    np.testing.assert_allclose(a, [0.6, 0.8], atol=1e-6)
+    assert math.isclose(float(np.hypot(*a)), 1.0, rel_tol=1e-6)
+
+
+def test_filter_works_with_stable_baselines3():
+    sb3 = pytest.importorskip("stable_baselines3")
+    env, system = avoid_env()
+    filtered = SafetyFilterWrapper(env, analytic_value_function(system), 0.0, margin=0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = sb3.PPO("MlpPolicy", filtered, n_steps=64, batch_size=32, n_epochs=1, seed=0,
+                        device="cpu")
+        model.learn(total_timesteps=128)
+    costs = []
+    obs, _ = filtered.reset(seed=1)
+    for _ in range(60):
+        action, _ = model.predict(obs, deterministic=True)
+        obs, _, term, trunc, info = filtered.step(action)
+        costs.append(info["cost"])
+        if term or trunc:
+            break
+    assert sum(costs) == 0.0
