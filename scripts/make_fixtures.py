@@ -4,7 +4,8 @@
 
 Writes dubins3d-avoid-gt.npz/.json and dubins3d-reach-gt.npz/.json: the Dubins3D tube value
 functions (T = 1, the paper's parameters) solved with hj_reachability at accuracy "very_high" on a
-41^3 grid with 11 tau slices, float32, compressed (about 1.3 MB each). Needs the ground-truth extra.
+51^3 grid with 6 tau slices (tau = 0, 0.2, ..., 1), float32, compressed (about 1.3 MB
+each; at this size 6 slices give the same rollout accuracy as 11). Needs the ground-truth extra.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ FIXTURES = ("dubins3d-avoid", "dubins3d-reach")
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--grid", type=int, default=41, help="grid points per dimension")
-    ap.add_argument("--times", type=int, default=11, help="stored tau slices in [0, T]")
+    ap.add_argument("--grid", type=int, default=51, help="grid points per dimension")
+    ap.add_argument("--times", type=int, default=6, help="stored tau slices in [0, T]")
     ap.add_argument("--accuracy", default="very_high", help="hj_reachability accuracy")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "tests" / "fixtures"))
     args = ap.parse_args(argv)

@@ -80,7 +80,7 @@ class GridValueFunction(ValueFunction):
         metadata: dict | None = None,
     ):
         vals = values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)
-        vals = np.ascontiguousarray(vals, dtype=np.float32)
+        vals = np.array(vals, dtype=np.float32, order="C")  # own, writable copy
         n = system.state_dim
         if vals.ndim != n + 1:
             raise ValueError(f"values must have shape [T, *grid] with {n} grid dims, got {vals.shape}")
