@@ -3,7 +3,7 @@ state-steps/s, for every registered id, with CartPole-v1 as the classic-control 
 
     python benchmarks/env_throughput.py [--num-envs 4096] [--steps 20000] [--repeats 5]
 
-Prints medians over ``--repeats`` timed runs measured in this one process (the machine is shared
+Prints medians over ``--repeats`` timed runs (vector env: of the per-step times) measured in this one process (the machine is shared
 and noisy: compare ratios within a run, not across runs).
 """
 
@@ -42,10 +42,12 @@ def vector_env_rate(env_id: str, num_envs: int, steps: int) -> float:
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(8, num_envs, venv.single_action_space.shape[0]))
     venv.step(actions[0])
-    t0 = time.perf_counter()
-    for k in range(steps):
+    times = []
+    for k in range(steps):  # per-step times (autoresets included); the median resists noise
+        t0 = time.perf_counter()
         venv.step(actions[k % 8])
-    return steps * num_envs / (time.perf_counter() - t0)
+        times.append(time.perf_counter() - t0)
+    return num_envs / statistics.median(times)
 
 
 def main() -> None:

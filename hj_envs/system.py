@@ -38,13 +38,27 @@ def _is_zero(v: Column) -> bool:
     return isinstance(v, (int, float)) and v == 0
 
 
+def _is_one(v: Column) -> bool:
+    return isinstance(v, (int, float)) and v == 1
+
+
+def _add(a: Column, b: Column) -> Column:
+    """``a + b`` without an array operation when either side is a structural zero."""
+    if _is_zero(a):
+        return b
+    if _is_zero(b):
+        return a
+    return a + b
+
+
 def _lin_comb(coeffs: Sequence[Column], cols: Sequence[Column]) -> Column:
-    """``sum_i coeffs[i] * cols[i]``, skipping structural zeros."""
+    """``sum_i coeffs[i] * cols[i]``, skipping structural zeros and unit factors (hot path)."""
     total: Column = 0.0
     for c, v in zip(coeffs, cols):
         if _is_zero(c) or _is_zero(v):
             continue
-        total = total + c * v
+        term = v if _is_one(c) else (c if _is_one(v) else c * v)
+        total = _add(total, term)
     return total
 
 
@@ -158,11 +172,11 @@ class ControlAffineSystem:
         """``f(x) + G(x) u (+ E(x) d)`` on columns."""
         f = self.drift(s, ops)
         G = self.control_matrix(s, ops)
-        out = [fi + _lin_comb(Gi, u) if not all(map(_is_zero, Gi)) else fi for fi, Gi in zip(f, G)]
+        out = [_add(fi, _lin_comb(Gi, u)) for fi, Gi in zip(f, G)]
         if d is not None:
             E = self.disturbance_matrix(s, ops)
             if E is not None:
-                out = [oi + _lin_comb(Ei, d) for oi, Ei in zip(out, E)]
+                out = [_add(oi, _lin_comb(Ei, d)) for oi, Ei in zip(out, E)]
         return out
 
     def wrap_columns(self, s: list[Column]) -> list[Column]:
