@@ -3,8 +3,8 @@ state-steps/s, for every registered id, with CartPole-v1 as the classic-control 
 
     python benchmarks/env_throughput.py [--num-envs 4096] [--steps 20000] [--repeats 5]
 
-Prints medians over ``--repeats`` timed runs (vector env: of the per-step times) measured in this one process (the machine is shared
-and noisy: compare ratios within a run, not across runs).
+Prints medians over ``--repeats`` timed runs (vector env: of the per-step times) measured in this
+one process (the machine is shared and noisy: compare ratios within a run, not across runs).
 """
 
 from __future__ import annotations
