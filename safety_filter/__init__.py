@@ -1,0 +1,27 @@
+"""Scenario-optimisation verification of learned reachability value functions, certificates and
+(by the lead) the safety-filter wrapper.
+
+    from safety_filter import verify, load_certificate
+    result = verify(vf, epsilon=1e-3, beta=1e-16, seed=0)   # Algorithm 1 of Lin & Bansal
+    result.delta, result.converged, result.guarantee
+    result.to_json("cert.json")                              # bound to vf.fingerprint()
+"""
+
+from safety_filter.certificate import SCHEMA_VERSION, load_certificate
+from safety_filter.refined import RefinedResult, refined_verify
+from safety_filter.rollout import RolloutConfig, RolloutResult, check_dt, rollout
+from safety_filter.scenario import (
+    clopper_pearson_upper,
+    exact_sample_count,
+    paper_sample_count,
+    sample_count,
+)
+from safety_filter.validate import ValidationReport, validate
+from safety_filter.verify import EmptyLevelSetError, VerificationResult, verify
+
+__all__ = [
+    "SCHEMA_VERSION", "EmptyLevelSetError", "RefinedResult", "RolloutConfig", "RolloutResult",
+    "ValidationReport", "VerificationResult", "check_dt", "clopper_pearson_upper",
+    "exact_sample_count", "load_certificate", "paper_sample_count", "refined_verify", "rollout",
+    "sample_count", "validate", "verify",
+]

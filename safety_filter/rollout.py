@@ -1,0 +1,194 @@
+"""Batched closed-loop rollouts under the value-induced policy, and the cost ``J`` they define.
+
+From an initial state ``x_0`` at time-to-go ``tau = T`` the policy is
+
+    u_k = u*(x_k, grad_x V(x_k, tau_k)),   tau_k = T - k dt,   k = 0, ..., K - 1,   K = T / dt,
+
+(with the disturbance's best response ``d_k = d*(x_k, grad V)`` when the system has one), the state is
+advanced by a fixed-step integrator (:mod:`hj_envs.integrators`), and ``l`` is evaluated at every
+step ``x_0, ..., x_K``. The trajectory's cost is ``J(x_0) = min_k l(x_k)``. A rollout *fails* when
+
+* avoid: ``J <= 0`` (the unsafe target was entered);
+* reach: ``J > 0`` (the goal was never reached).
+
+Two sound shortcuts make the failure flags cheap (``full=False``): a trajectory is finished as soon
+as its outcome is decided -- avoid: ``l <= 0`` (failed) or ``l(x_k) > c (T - k dt)`` (it can no
+longer fail, where ``c = system.target_rate_bound`` bounds how fast ``l`` can fall per unit time);
+reach: ``l <= 0`` (succeeded) or ``l(x_k) > c (T - k dt)`` (can no longer succeed, failed). Finished
+trajectories leave the batch at once, so later steps evaluate the value network on fewer states.
+Both integrators move a state by at most ``dt * sup|f|`` per step, so the bound also holds between
+the discrete steps. ``full=True`` runs every trajectory to the end and returns the exact ``J``
+(for histograms and the refined correction's training data). Nothing per-step is stored.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import torch
+
+from hj_envs.integrators import INTEGRATORS, step_tensor
+
+__all__ = ["RolloutConfig", "RolloutResult", "check_dt", "rollout"]
+
+#: absolute slack on the "can no longer fail" test, for float32 rounding of l
+_RATE_SLACK = 1e-5
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Settings of verification rollouts (stored in certificates).
+
+    Attributes:
+        dt: integration step; must divide the horizon (``T / dt`` an integer within 1e-9).
+        integrator: ``"euler"`` or ``"rk4"`` (:data:`hj_envs.integrators.INTEGRATORS`).
+        batch_size: states per chunk (bounds memory; chunks run one after the other).
+        shortcuts: finish trajectories whose outcome is decided (see the module docstring).
+    """
+
+    dt: float = 0.0025
+    integrator: str = "euler"
+    batch_size: int = 65536
+    shortcuts: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"RolloutConfig: dt must be a finite number > 0, got {self.dt!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"RolloutConfig: unknown integrator {self.integrator!r}; "
+                             f"known: {sorted(INTEGRATORS)}")
+        if int(self.batch_size) < 1:
+            raise ValueError(f"RolloutConfig: batch_size must be >= 1, got {self.batch_size}")
+
+    def steps(self, horizon: float) -> int:
+        """``K = T / dt``; raises ``ValueError`` if ``dt`` does not divide the horizon."""
+        k = round(horizon / self.dt)
+        if k < 1 or abs(k * self.dt - horizon) > 1e-9 * max(1.0, horizon):
+            raise ValueError(f"dt={self.dt} does not divide the horizon T={horizon}")
+        return int(k)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class RolloutResult:
+    """Outcome of :func:`rollout` for ``B`` initial states.
+
+    Attributes:
+        failed: ``[B]`` bool, the failure flags defined in the module docstring.
+        cost: ``[B]`` exact ``J = min_k l(x_k)`` when run with ``full=True``, else None.
+        state_steps: number of (state, step) value-and-gradient evaluations performed.
+        steps: ``K``, the number of integration steps of a full trajectory.
+    """
+
+    failed: torch.Tensor
+    cost: torch.Tensor | None
+    state_steps: int
+    steps: int
+
+
+def _policy_step(vf, system, x: torch.Tensor, tau: float, dt: float, method: str) -> torch.Tensor:
+    _, grad = vf.value_and_gradient(x, tau)
+    if not torch.isfinite(grad).all():
+        raise ValueError(f"value function returned a non-finite gradient at tau={tau:g} "
+                         f"({int((~torch.isfinite(grad)).any(-1).sum())} of {x.shape[0]} states)")
+    u = system.optimal_control(x, grad)
+    d = system.optimal_disturbance(x, grad)
+    return step_tensor(system, x, u, dt, method, d)
+
+
+def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
+    system = vf.system
+    horizon = system.horizon
+    K = config.steps(horizon)
+    dt, method = config.dt, config.integrator
+    avoid = system.mode == "avoid"
+    rate = system.target_rate_bound
+    shortcuts = config.shortcuts and not full
+    B = x0.shape[0]
+    failed = torch.zeros(B, dtype=torch.bool, device=x0.device)
+    x = x0
+    idx = torch.arange(B, device=x0.device)
+    l = system.target(x)
+    cost = None if shortcuts else l.clone()  # running minimum of l (no shortcuts)
+    state_steps = 0
+    for k in range(K + 1):
+        time_left = horizon - k * dt
+        if not shortcuts:
+            if k > 0:
+                cost = torch.minimum(cost, l)
+        else:
+            hit = l <= 0
+            if rate is not None:
+                hopeless = l > rate * time_left * (1 + 1e-6) + _RATE_SLACK
+            else:
+                hopeless = torch.zeros_like(hit)
+            if avoid:
+                failed[idx[hit]] = True
+            else:
+                failed[idx[hopeless & ~hit]] = True
+            keep = ~(hit | hopeless)
+            if k == K:
+                if not avoid:  # never reached the goal
+                    failed[idx[keep]] = True
+                break
+            if not bool(keep.all()):
+                x, idx = x[keep], idx[keep]
+            if x.shape[0] == 0:
+                break
+        if k == K:
+            break
+        x = _policy_step(vf, system, x, time_left, dt, method)
+        state_steps += x.shape[0]
+        l = system.target(x)
+    if not shortcuts:
+        failed = cost <= 0 if avoid else cost > 0
+    return failed, cost, state_steps, K
+
+
+def rollout(vf, x0: torch.Tensor, config: RolloutConfig | None = None, *,
+            full: bool = False) -> RolloutResult:
+    """Roll ``x0: [B, n]`` out under ``vf``'s induced policy from ``tau = T`` to 0.
+
+    Runs in chunks of ``config.batch_size`` under ``torch.no_grad()`` on ``x0``'s device and dtype.
+    ``full=True`` returns the exact trajectory minimum ``J`` in ``cost`` (no shortcuts).
+    """
+    config = config or RolloutConfig()
+    system = vf.system
+    system._check(x0, "x0")
+    failed, costs, total = [], [], 0
+    K = config.steps(system.horizon)
+    with torch.no_grad():
+        for chunk in x0.split(int(config.batch_size)):
+            f, c, s, K = _rollout_chunk(vf, chunk, config, full)
+            failed.append(f)
+            total += s
+            if c is not None:
+                costs.append(c)
+    if not failed:
+        empty = torch.zeros(0, dtype=torch.bool, device=x0.device)
+        return RolloutResult(empty, x0.new_zeros(0) if full else None, 0, K)
+    return RolloutResult(torch.cat(failed), torch.cat(costs) if full else None, total, K)
+
+
+def check_dt(vf, x0: torch.Tensor, config: RolloutConfig, tolerance: float = 0.01) -> dict:
+    """Halve ``dt`` on the states ``x0: [B, n]`` and compare which fail.
+
+    Returns a JSON-ready dict with both failure counts, the number and fraction of states whose
+    flag changed, the ``tolerance`` on that fraction and whether it ``passed``.
+    """
+    if not (0 <= tolerance <= 1):
+        raise ValueError(f"dt-check tolerance must be in [0, 1], got {tolerance}")
+    coarse = rollout(vf, x0, config)
+    fine = rollout(vf, x0, replace(config, dt=config.dt / 2))
+    changed = int((coarse.failed != fine.failed).sum())
+    n = int(x0.shape[0])
+    frac = changed / n if n else 0.0
+    return {
+        "states": n, "dt": config.dt, "half_dt": config.dt / 2,
+        "failures_dt": int(coarse.failed.sum()), "failures_half_dt": int(fine.failed.sum()),
+        "changed": changed, "changed_fraction": frac, "tolerance": float(tolerance),
+        "passed": frac <= tolerance,
+    }
