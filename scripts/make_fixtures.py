@@ -1,6 +1,6 @@
 """Regenerate the committed ground-truth fixtures under tests/fixtures/.
 
-    python scripts/make_fixtures.py [--grid 41] [--times 11] [--out tests/fixtures]
+    python scripts/make_fixtures.py [--grid 51] [--times 6] [--out tests/fixtures]
 
 Writes dubins3d-avoid-gt.npz/.json and dubins3d-reach-gt.npz/.json: the Dubins3D tube value
 functions (T = 1, the paper's parameters) solved with hj_reachability at accuracy "very_high" on a

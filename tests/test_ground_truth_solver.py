@@ -1,0 +1,88 @@
+"""The hj_reachability adapter against closed-form value functions, and the optional extra."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hj_envs.systems import Dubins3D, MultiVehicleCollision, SingleIntegrator, analytic_value_function
+
+pytest.importorskip("hj_reachability")
+
+from hj_envs.ground_truth import solve  # noqa: E402
+
+
+def test_single_integrator_2d_reach_matches_closed_form():
+    """Acceptance 2: V(x, tau) = max(||x|| - tau, 0) - R within grid error (Ball input set)."""
+    system = SingleIntegrator(dim=2, mode="reach")
+    exact = analytic_value_function(system)
+    errors = {}
+    for n in (21, 41):
+        vf = solve(system, grid_points=n, times=6)
+        h = 2.0 / (n - 1)
+        mesh = np.meshgrid(*vf.axes(), indexing="ij")
+        r = np.hypot(*mesh)
+        err = np.stack([np.abs(vf.values[k] - (np.maximum(r - t, 0) - system.radius))
+                        for k, t in enumerate(vf.taus)])
+        assert err.max() < h, (n, err.max())        # pointwise: within one cell width
+        assert err.mean() < 0.1 * h, (n, err.mean())
+        errors[n] = err.mean()
+        # off-grid (interpolated) against the formula at random (x, tau)
+        g = torch.Generator().manual_seed(0)
+        x = system.sample_domain(2000, generator=g, dtype=torch.float64)
+        tau = torch.rand(2000, generator=g, dtype=torch.float64)
+        assert (vf.value(x, tau) - exact.value(x, tau)).abs().mean() < 0.15 * h
+    assert errors[41] < 0.75 * errors[21]  # converges with the grid
+
+
+def test_single_integrator_avoid_keeps_the_target_function():
+    system = SingleIntegrator(dim=2, mode="avoid")
+    vf = solve(system, grid_points=31, times=3)
+    mesh = np.meshgrid(*vf.axes(), indexing="ij")
+    l0 = np.hypot(*mesh) - system.radius
+    assert np.abs(vf.values[-1] - l0).max() < 2.0 / 30
+
+
+def test_dubins3d_coarse_solve_agrees_with_fixture_and_time_convention():
+    system = Dubins3D(mode="avoid")
+    vf = solve(system, grid_points=25, times=3, accuracy="high")
+    assert vf.values.shape == (3, 25, 25, 25)
+    np.testing.assert_allclose(vf.taus, [0.0, 0.5, 1.0])
+    # tau = 0 is l; the set grows with tau (tube); a car at the target boundary heading into it
+    # is in the BRT, one heading away with the full horizon ahead is not
+    assert np.all(np.diff(vf.values, axis=0) <= 1e-5)
+    x = torch.tensor([[0.35, 0.0, np.pi], [0.35, 0.0, 0.0]], dtype=torch.float64)
+    v = vf.value(x, 1.0)
+    assert v[0] < 0 < v[1]
+    assert vf.metadata["solver"] == "hj_reachability" and vf.metadata["accuracy"] == "high"
+
+
+def test_solve_rejects_bad_requests():
+    with pytest.raises(ValueError, match="state_dim <= 4"):
+        solve(MultiVehicleCollision())
+    with pytest.raises(ValueError, match="entries"):
+        solve(Dubins3D(), grid_points=[11, 11])
+    with pytest.raises(ValueError, match="times"):
+        solve(Dubins3D(), grid_points=11, times=1)
+    with pytest.raises(ValueError, match="accuracy"):
+        solve(Dubins3D(), grid_points=11, accuracy="extreme")
+
+
+def test_package_works_without_the_extra_and_says_how_to_install():
+    code = (
+        "import sys\n"
+        "sys.modules['jax'] = None; sys.modules['hj_reachability'] = None\n"
+        "import hj_envs, hj_envs.metrics, hj_envs.plotting\n"
+        "from hj_envs.ground_truth import solve, load_ground_truth, GroundTruthUnavailableError\n"
+        "from hj_envs.cli import main\n"
+        "assert main(['list', '--json']) == 0\n"
+        "try:\n"
+        "    solve(hj_envs.make_system('dubins3d-avoid'), 11)\n"
+        "except GroundTruthUnavailableError as e:\n"
+        "    print('MSG', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "pip install 'hj-envs[ground-truth]'" in out.stdout
