@@ -86,3 +86,25 @@ def test_package_works_without_the_extra_and_says_how_to_install():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "pip install 'hj-envs[ground-truth]'" in out.stdout
+
+
+def test_hjr_ground_truth_cli_writes_a_loadable_file(tmp_path, capsys):
+    import json
+
+    from hj_envs.cli import main
+    from hj_envs.ground_truth import load_ground_truth
+
+    out = tmp_path / "si.npz"
+    rc = main(["ground-truth", "single-integrator", "--param", "dim=1", "--grid", "41",
+               "--times", "3", "--accuracy", "high", "--out", str(out), "--quiet"])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    vf = load_ground_truth(out, system=SingleIntegrator(dim=1))
+    assert report["sha256"] == vf.sha256() and vf.shape == (41,)
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["solver"] == "hj_reachability" and meta["accuracy"] == "high"
+    assert meta["solver_versions"]["hj_reachability"]
+    # 1-D reach: V(x, T) = max(|x| - T, 0) - R, i.e. everything within 1.25 reaches
+    assert np.all(vf.values[-1] <= -0.25 + 2.0 / 40)
+    assert main(["ground-truth", "multi-vehicle-collision", "--grid", "5", "--out",
+                 str(tmp_path / "x.npz")]) == 2
