@@ -55,7 +55,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
                         max_iterations=args.max_iterations, rollout_config=config,
                         shard_size=args.shard_size, executor=executor,
                         dt_check_samples=args.dt_check_samples, device=args.device,
-                        progress=not args.quiet)
+                        progress=not args.quiet, journal=args.journal)
     except (ValueError, TypeError, FileNotFoundError, ImportError) as e:
         print(f"hjr verify: error: {e}", file=sys.stderr)
         return 2
@@ -94,6 +94,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="states re-run at dt/2 (0: skip)")
     p.add_argument("--validate", type=int, default=0, metavar="N",
                    help="validate on N fresh samples of the recovered set (e.g. 1000000)")
+    p.add_argument("--journal", default=None, metavar="PATH",
+                   help="JSONL record of finished shards; rerunning resumes from it")
     p.add_argument("--ray", action="store_true", help="run shards on Ray (extra 'distributed')")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")

@@ -182,6 +182,73 @@ def local_executor(vf, tasks: Sequence[ShardTask], config: RolloutConfig, region
             for t in tqdm(tasks, desc=desc, disable=not progress, leave=False)]
 
 
+class Journal:
+    """Append-only JSONL record of finished shards, so an interrupted run resumes where it stopped.
+
+    The first line identifies the run (value-function fingerprint, system, seed, N, shard size,
+    rollout settings, k, M); a journal of another run is refused. Each further line is one
+    :class:`ShardOutcome` with its task's level. Shards are deterministic in their seeds, so a
+    resumed run gives exactly the result of an uninterrupted one.
+    """
+
+    def __init__(self, path, header: dict):
+        import json  # noqa: PLC0415
+        from pathlib import Path  # noqa: PLC0415
+
+        self.path, self.header, self.done = Path(path), header, {}
+        self._json = json
+        if self.path.exists() and self.path.stat().st_size > 0:
+            lines = self.path.read_text().splitlines()
+            head = json.loads(lines[0])
+            if head != json.loads(json.dumps(header)):
+                raise ValueError(f"journal {self.path} belongs to another run: {head}")
+            for line in lines[1:]:
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    break  # a torn last line from an interrupted write
+                level = rec.pop("level")
+                self.done[(rec["iteration"], rec["shard"], repr(float(level)))] = ShardOutcome(**rec)
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text(json.dumps(header) + "\n")
+
+    def get(self, task: ShardTask) -> ShardOutcome | None:
+        return self.done.get((task.iteration, task.shard, repr(float(task.level))))
+
+    def add(self, task: ShardTask, out: ShardOutcome) -> None:
+        rec = dict(out.__dict__, level=task.level)
+        with open(self.path, "a") as fh:
+            fh.write(self._json.dumps(rec) + "\n")
+            fh.flush()
+
+
+def _journaled(executor, journal: Journal | None):
+    if journal is None:
+        return executor
+
+    def run(vf, tasks, config, region=None, progress=True, desc=""):
+        have = {t.shard: journal.get(t) for t in tasks}
+        todo = [t for t in tasks if have[t.shard] is None]
+        outs = [o for o in have.values() if o is not None]
+        if todo:
+            if executor is local_executor:  # record shard by shard
+                from tqdm.auto import tqdm  # noqa: PLC0415
+
+                for t in tqdm(todo, desc=desc, disable=not progress, leave=False):
+                    o = run_shard(vf, t, config, region)
+                    journal.add(t, o)
+                    outs.append(o)
+            else:
+                new = executor(vf, todo, config, region, progress, desc)
+                for t, o in zip(sorted(todo, key=lambda t: t.shard), new):
+                    journal.add(t, o)
+                outs.extend(new)
+        return sorted(outs, key=lambda o: o.shard)
+
+    return run
+
+
 def _fmt(v: float) -> str:
     return f"{v:.6g}"
 
@@ -308,6 +375,12 @@ class VerificationResult:
         return "\n".join(lines)
 
 
+def _jsonable(d: dict) -> dict:
+    from safety_filter.certificate import _enc  # noqa: PLC0415
+
+    return _enc(dict(d))
+
+
 def _resolve_executor(executor) -> tuple[Executor, str]:
     if executor is None or executor == "local":
         return local_executor, "local"
@@ -349,6 +422,7 @@ def verify(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
     progress: bool = True,
+    journal: str | None = None,
 ) -> VerificationResult:
     """Run Algorithm 1 (see the module docstring) on ``vf`` and return a :class:`VerificationResult`.
 
@@ -369,14 +443,16 @@ def verify(
         system: if given, must be the same system as ``vf.system`` (else ``ValueError``).
         region: optional restriction of the domain ``X`` (``[B, n] -> [B]`` bool), e.g. a bin.
         device, dtype: where and in which precision samples and rollouts run.
+        journal: path of a JSONL file recording finished shards; a rerun with the same
+            arguments resumes from it (see :class:`Journal`).
     """
     t_start = time.perf_counter()
     eps, b = _check_unit("epsilon", epsilon), _check_unit("beta", beta)
     k = _check_k(robust_k)
     check_value_function(vf)
     if system is not None and not vf.system.same_as(system):
-        raise ValueError(f"value function is for {vf.system.spec()} but verification was asked "
-                         f"for {system.spec()}")
+        raise ValueError(f"the value function's system {vf.system.spec()} is not the system "
+                         f"verification was asked for, {system.spec()}")
     if isinstance(max_iterations, bool) or int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
     M = int(max_iterations)
@@ -400,6 +476,12 @@ def verify(
                 f"tail gives error probability {conf:.3g} > beta; need N >= {need} "
                 f"(paper bound: {paper_sample_count(eps, b)})")
     run_exec, exec_name = _resolve_executor(executor)
+    if journal is not None:
+        header = {"value_function": _jsonable(vf.fingerprint()), "system": vf.system.spec(),
+                  "seed": int(seed), "n_samples": N, "shard_size": int(shard_size),
+                  "rollout": config.to_dict(), "robust_k": k, "max_iterations": M,
+                  "dtype": str(dtype), "device": str(device), "region": region is not None}
+        run_exec = _journaled(run_exec, Journal(journal, header))
     system_ = vf.system
     mode = system_.mode
     level = -math.inf if mode == "avoid" else math.inf
@@ -428,6 +510,11 @@ def verify(
                "state_steps": sum(o.state_steps for o in outs),
                "seconds": time.perf_counter() - t0}
         history.append(rec)
+        if progress:
+            from tqdm.auto import tqdm  # noqa: PLC0415
+
+            tqdm.write(f"[verify] iteration {i}: level {_fmt(level)}, {failures} failures in {N} "
+                       f"samples, acceptance {rec['acceptance_rate']:.3f}, {rec['seconds']:.1f} s")
         last_tested = (level, failures)
         if failures <= k:
             status, converged, final_failures = "converged", True, failures

@@ -1,0 +1,96 @@
+"""Rollouts under the value-induced policy: shortcuts are sound, J is the trajectory minimum."""
+
+import pytest
+import torch
+
+from hj_envs.integrators import step_tensor
+from hj_envs.systems import SingleIntegrator, analytic_value_function, make_system
+from hj_envs.value import AnalyticValueFunction, ShiftedValueFunction
+from safety_filter.rollout import RolloutConfig, check_dt, rollout
+
+
+def _brute_cost(vf, x0, dt, method):
+    """Stored-trajectory reference: per-step autograd gradient, all states to the end."""
+    system = vf.system
+    K = round(system.horizon / dt)
+    x = x0.clone()
+    ls = [system.target(x)]
+    for k in range(K):
+        xg = x.clone().requires_grad_(True)
+        v = vf.value(xg, system.horizon - k * dt)
+        (g,) = torch.autograd.grad(v.sum(), xg)
+        u = system.optimal_control(x, g)
+        x = step_tensor(system, x, u, dt, method)
+        ls.append(system.target(x))
+    return torch.stack(ls).min(0).values
+
+
+@pytest.mark.parametrize("mode", ["avoid", "reach"])
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_full_cost_matches_stored_trajectory_reference(mode, method):
+    system = make_system(f"dubins3d-{mode}")
+    # a smooth non-trivial value function: l(x) plus a heading-dependent term
+    vf = AnalyticValueFunction(
+        system, lambda x, tau: x[:, :2].norm(dim=-1) - 0.25 + 0.1 * tau * torch.sin(x[:, 2]),
+        name="test_smooth")
+    x0 = system.sample_domain(300, torch.Generator().manual_seed(0))
+    cfg = RolloutConfig(dt=0.05, integrator=method)
+    res = rollout(vf, x0, cfg, full=True)
+    ref = _brute_cost(vf, x0, 0.05, method)
+    torch.testing.assert_close(res.cost, ref, atol=1e-5, rtol=0)
+    expect = ref <= 0 if mode == "avoid" else ref > 0
+    assert torch.equal(res.failed, expect)
+    # shortcuts give exactly the same verdicts with fewer evaluations
+    fast = rollout(vf, x0, cfg)
+    assert torch.equal(fast.failed, res.failed)
+    assert fast.state_steps < res.state_steps == 300 * 20
+
+
+@pytest.mark.parametrize("mode", ["avoid", "reach"])
+def test_exact_value_function_verdicts_match_the_true_sign(mode):
+    system = SingleIntegrator(mode=mode, horizon=0.5)
+    vf = analytic_value_function(system)
+    x0 = system.sample_domain(4000, torch.Generator().manual_seed(1))
+    v = vf.value(x0, system.horizon)
+    res = rollout(vf, x0, RolloutConfig(dt=0.01))
+    truth = v <= 0 if mode == "avoid" else v > 0
+    far = v.abs() > 0.02  # away from the boundary, integration error cannot flip the verdict
+    assert torch.equal(res.failed[far], truth[far])
+    assert 0 < int(truth.sum()) < 4000
+
+
+def test_batch_size_and_dtype_do_not_change_verdicts():
+    system = SingleIntegrator(mode="reach", horizon=0.5)
+    vf = ShiftedValueFunction(analytic_value_function(system), 0.05)
+    x0 = system.sample_domain(1000, torch.Generator().manual_seed(2))
+    a = rollout(vf, x0, RolloutConfig(dt=0.02, batch_size=1000))
+    b = rollout(vf, x0, RolloutConfig(dt=0.02, batch_size=77))
+    c = rollout(vf, x0.double(), RolloutConfig(dt=0.02))
+    assert torch.equal(a.failed, b.failed) and a.state_steps == b.state_steps
+    v = vf.value(x0, 0.5)
+    far = (v - 0.05).abs() > 1e-3
+    assert torch.equal(a.failed[far], c.failed[far])
+
+
+def test_dt_check_reports_flags_changed_by_halving_dt():
+    system = SingleIntegrator(mode="avoid", horizon=0.5)
+    vf = analytic_value_function(system)
+    x0 = system.sample_domain(500, torch.Generator().manual_seed(3))
+    info = check_dt(vf, x0, RolloutConfig(dt=0.05), tolerance=0.0)
+    assert info["states"] == 500 and info["dt"] == 0.05 and info["half_dt"] == 0.025
+    assert info["changed"] == 0 and info["passed"]
+    assert info["failures_dt"] == int((vf.value(x0, 0.5) <= 0).sum())
+
+
+def test_bad_rollout_settings():
+    with pytest.raises(ValueError, match="dt"):
+        RolloutConfig(dt=0.0)
+    with pytest.raises(ValueError, match="integrator"):
+        RolloutConfig(integrator="leapfrog")
+    system = SingleIntegrator(mode="avoid", horizon=0.5)
+    vf = analytic_value_function(system)
+    with pytest.raises(ValueError, match="divide"):
+        rollout(vf, torch.zeros(3, 2), RolloutConfig(dt=0.3))
+    nan_vf = AnalyticValueFunction(system, lambda x, tau: x.norm(dim=-1) * torch.nan, name="nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        rollout(nan_vf, torch.full((4, 2), 0.5), RolloutConfig(dt=0.1))
