@@ -245,12 +245,29 @@ class NeuralValueFunction(ValueFunction):
         n = self.net(self.features(xd, t)).squeeze(-1)
         return self._output(n, xd, t).to(device=x.device, dtype=x.dtype)
 
+    def _smoothed_target_gradient(self, x: torch.Tensor, h: float) -> torch.Tensor:
+        """Central-difference ``dl/dx`` with step ``h * half-width`` per dimension: ``[B, n]``.
+
+        Equals ``dl/dx`` up to ``O(h^2)`` where ``l`` is smooth and shrinks towards the average
+        slope at a kink (e.g. 0 at the apex of the cone ``||x|| - R``).
+        """
+        cols = []
+        for i in range(x.shape[1]):
+            step = h * (self._hi[i] - self._lo[i]) / 2
+            e = torch.zeros_like(x)
+            e[:, i] = step
+            cols.append((self.system.target(x + e) - self.system.target(x - e)) / (2 * step))
+        return torch.stack(cols, dim=-1).detach()
+
     def value_gradient_dtau(
-        self, x: torch.Tensor, tau: float | torch.Tensor
+        self, x: torch.Tensor, tau: float | torch.Tensor, target_smoothing: float = 0.0
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(V [B], dV/dx [B, n], dV/dtau [B])`` from one pass (module docstring for the math).
 
-        Differentiable w.r.t. the network parameters when autograd is on.
+        Differentiable w.r.t. the network parameters when autograd is on. ``target_smoothing``
+        ``h > 0`` (training only) replaces the ``dl/dx`` term of ``dV/dx`` by its central
+        difference of relative step ``h`` (:meth:`_smoothed_target_gradient`); see
+        :class:`training.config.TrainConfig` ``target_smoothing`` for why.
         """
         xd, t = self._inputs(x, tau)
         e = self.features(xd, t)
@@ -269,6 +286,8 @@ class NeuralValueFunction(ValueFunction):
             v, gx, gt = a * nval + self.output_offset, a * gn_x, a * gn_t
         else:
             lx, gl = self._target_and_gradient(xd)
+            if target_smoothing > 0:
+                gl = self._smoothed_target_gradient(xd, target_smoothing)
             if self.parameterization == "residual":
                 v, gx, gt = lx + a * nval, gl + a * gn_x, a * gn_t
             else:

@@ -1,0 +1,303 @@
+"""The DeepReach training loop: ``train(system, config, out_dir)``.
+
+Each step samples ``points`` states uniformly over the domain and time-to-go
+``tau ~ U(0, tau_max(step))`` (:mod:`training.sampling`), evaluates ``V``, ``dV/dx`` and
+``dV/dtau`` in one pass, and minimises the HJB-VI residual (:mod:`training.losses`); the
+``vanilla`` and ``residual`` forms add the boundary loss on ``boundary_points`` states at
+``tau = 0``, weighted by an adaptively balanced ``lambda`` (gradient-size balancing: every
+``balance_every`` steps ``lambda <- (1 - alpha) lambda + alpha max|grad L_pde| / mean|grad L_bc|``),
+after ``pretrain_steps`` of boundary-only pretraining. Adam with an exponentially decaying rate.
+
+Outputs in ``out_dir``: ``config.json``, ``log.csv`` (one row per ``log_every`` steps),
+``model.json`` / ``model.safetensors`` (the latest model, loadable with
+:func:`training.load_value_function`), ``state.json`` + ``state-<step>.safetensors`` (the resume
+checkpoint, :mod:`training.checkpoint`), and ``snapshots/`` when ``snapshot_every > 0``.
+
+Determinism: all randomness comes from one seeded ``torch.Generator`` (sampling) and the seeded
+initialisation, and the checkpoint stores the generator state, so a resumed run takes exactly the
+steps of an uninterrupted one (bit-identical weights on the same device and thread count).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from hj_envs.system import ControlAffineSystem
+from training.checkpoint import TrainState, load_train_state, save_train_state
+from training.config import TrainConfig
+from training.io import atomic_write_json, save_value_function
+from training.losses import boundary_loss, pde_loss
+from training.networks import Siren
+from training.sampling import Sampler
+from training.value_function import InputEncoding, NeuralValueFunction
+
+__all__ = ["NonFiniteLossError", "TrainResult", "build_value_function", "train"]
+
+LOG_FIELDS = ["step", "phase", "tau_max", "loss", "pde", "boundary", "boundary_weight", "lr",
+              "wall_s"]
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss became NaN or infinite; the run stopped and kept its last good checkpoint."""
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    value_function: NeuralValueFunction
+    out_dir: Path
+    steps: int
+    wall_seconds: float
+    losses: dict = field(default_factory=dict)
+    resumed_from: int | None = None
+
+    @property
+    def model_path(self) -> Path:
+        return self.out_dir / "model.json"
+
+
+def build_value_function(system: ControlAffineSystem, config: TrainConfig) -> NeuralValueFunction:
+    """The untrained, seeded model that :func:`train` starts from."""
+    enc = InputEncoding.for_system(system, periodic_embedding=config.periodic_embedding)
+    gen = torch.Generator().manual_seed(int(config.seed))
+    net = Siren(enc.in_features, config.width, config.depth, 1, config.omega_0, config.omega_0,
+                generator=gen)
+    net.to(config.device)
+    return NeuralValueFunction(system, net, config.parameterization, enc,
+                               output_scale=config.output_scale,
+                               output_offset=config.output_offset)
+
+
+def _lr_at(config: TrainConfig, step: int) -> float:
+    return config.lr * config.lr_final_factor ** (step / max(1, config.total_steps))
+
+
+def _check_finite(step: int, terms: dict[str, torch.Tensor], out_dir: Path) -> None:
+    for name, v in terms.items():
+        if v is not None and not torch.isfinite(v).all():
+            raise NonFiniteLossError(
+                f"non-finite {name} loss ({v.item()}) at step {step}; the run stopped and kept "
+                f"its last good checkpoint in {out_dir} (state.json, model.json). Lower --lr, "
+                f"enable --grad-clip, or check the system's dynamics/target for NaNs.")
+
+
+def _open_log(path: Path, keep_until: int | None) -> tuple:
+    """Open the CSV log for appending; on resume drop rows past the checkpoint step."""
+    if keep_until is not None and path.exists():
+        with open(path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= keep_until]
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, path)
+    new = not path.exists() or keep_until is None
+    fh = open(path, "w" if new else "a", newline="")
+    writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+    if new:
+        writer.writeheader()
+    return fh, writer
+
+
+def _tensorboard(out_dir: Path, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        import warnings
+
+        warnings.warn("tensorboard requested but not installed; logging to CSV only",
+                      stacklevel=3)
+        return None
+    return SummaryWriter(str(out_dir / "tensorboard"))
+
+
+def train(
+    system: ControlAffineSystem,
+    config: TrainConfig,
+    out_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    max_steps: int | None = None,
+) -> TrainResult:
+    """Train a DeepReach value function for ``system``.
+
+    Args:
+        system: any :class:`~hj_envs.system.ControlAffineSystem` (a registered or a user's own).
+        config: the run's :class:`TrainConfig` (e.g. ``training.preset("dubins3d-avoid", "cpu")``).
+        out_dir: run directory (default ``runs/<system name>-<mode>``).
+        resume: continue from ``out_dir``'s checkpoint (its config and system must match); without
+            it an existing checkpoint in ``out_dir`` is an error (nothing is overwritten silently).
+        max_steps: stop (with a checkpoint) after this many total steps, e.g. to split a run.
+
+    Returns:
+        :class:`TrainResult` (the trained value function and where it was written).
+
+    Raises:
+        NonFiniteLossError: a loss became NaN/inf (the last good checkpoint is kept).
+        ValueError: bad config, or a resume against a different config or system.
+    """
+    if not isinstance(system, ControlAffineSystem):
+        raise TypeError(f"system must be a ControlAffineSystem, got {type(system).__name__}")
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+    out = Path(out_dir) if out_dir is not None else Path("runs") / f"{system.name}-{system.mode}"
+    out.mkdir(parents=True, exist_ok=True)
+    if config.threads:
+        torch.set_num_threads(int(config.threads))
+    device = torch.device(config.device)
+    cfg_dict, spec = config.to_dict(), system.spec()
+
+    vf = build_value_function(system, config)
+    params = list(vf.net.parameters())
+    optim = torch.optim.Adam(params, lr=config.lr)
+    sampler = Sampler(system, config)
+    balance = float(config.boundary_weight)
+    wall0 = 0.0
+    start = 0
+    resumed_from = None
+    has_ckpt = (out / "state.json").exists()
+    if has_ckpt and not resume:
+        raise ValueError(f"{out} already holds a training checkpoint; pass resume=True "
+                         "(--resume) to continue it, or choose another output directory")
+    if resume and has_ckpt:
+        state, meta = load_train_state(out)
+        if meta["config"] != cfg_dict:
+            diff = {k: (meta["config"].get(k), v) for k, v in cfg_dict.items()
+                    if meta["config"].get(k) != v}
+            raise ValueError(f"{out}: cannot resume with a different config (checkpoint vs now: "
+                             f"{diff})")
+        from training.io import _spec_equal
+
+        if not _spec_equal(meta["system"], spec):
+            raise ValueError(f"{out}: checkpoint is for system {meta['system']}, not {spec}")
+        vf.net.load_state_dict(state.model)
+        optim.load_state_dict(state.optim)
+        sampler.generator.set_state(state.rng)
+        balance, wall0, start = state.balance_weight, state.wall_seconds, state.step
+        resumed_from = start
+    atomic_write_json(out / "config.json", {"schema": "hj-envs/train-config",
+                                            "schema_version": 1, "config": cfg_dict,
+                                            "system": spec})
+    total = config.total_steps if max_steps is None else min(config.total_steps, int(max_steps))
+    log_fh, log = _open_log(out / "log.csv", start if resumed_from is not None else None)
+    tb = _tensorboard(out, config.tensorboard)
+    last: dict = {}
+    t0 = time.perf_counter()
+
+    def wall() -> float:
+        return wall0 + time.perf_counter() - t0
+
+    def checkpoint(step: int) -> None:
+        st = TrainState(step=step, model=vf.net.state_dict(), optim=optim.state_dict(),
+                        rng=sampler.generator.get_state(), balance_weight=balance,
+                        wall_seconds=wall(), losses=last)
+        meta = {"train": {"step": step, "total_steps": config.total_steps, "losses": last,
+                          "wall_seconds": wall(), "config": cfg_dict}}
+        save_value_function(vf, out, metadata=meta)
+        if config.snapshot_every and step % config.snapshot_every == 0:
+            save_value_function(vf, out / "snapshots" / f"model-{step:08d}.json", metadata=meta)
+        save_train_state(out, st, cfg_dict, spec)
+
+    bar_ctx = contextlib.nullcontext(None)
+    if config.progress:
+        from tqdm.auto import tqdm
+
+        bar_ctx = tqdm(total=total, initial=start, desc=f"train {system.name}/{system.mode}",
+                       dynamic_ncols=True, mininterval=1.0)
+    try:
+        with bar_ctx as bar:
+            if start == 0 and (config.snapshot_every or total == 0):
+                checkpoint(0)
+            for step in range(start, total):
+                lr = _lr_at(config, step)
+                for g in optim.param_groups:
+                    g["lr"] = lr
+                batch = sampler.sample(step)
+                terms: dict[str, torch.Tensor | None] = {"pde": None, "boundary": None}
+                if not batch.pretrain:
+                    x, tau = batch.x.to(device), batch.tau.to(device)
+                    v, gx, gt = vf.value_gradient_dtau(x, tau, config.target_smoothing)
+                    terms["pde"] = pde_loss(system, x, v, gx, gt, config.loss_norm)
+                if batch.x0 is not None:
+                    x0 = batch.x0.to(device)
+                    v0 = vf.value(x0, torch.zeros(x0.shape[0], device=device, dtype=x0.dtype))
+                    terms["boundary"] = boundary_loss(v0, system.target(x0), config.loss_norm)
+                _check_finite(step, terms, out)
+                optim.zero_grad(set_to_none=True)
+                pde, bc = terms["pde"], terms["boundary"]
+                if pde is not None and bc is not None and config.adaptive_balance and \
+                        step % config.balance_every == 0:
+                    g_pde = torch.autograd.grad(pde, params, retain_graph=True)
+                    g_bc = torch.autograd.grad(bc, params, allow_unused=True)
+                    g_bc = [torch.zeros_like(p) if g is None else g for p, g in zip(params, g_bc)]
+                    top = max(g.abs().max() for g in g_pde)
+                    mean = torch.cat([g.abs().flatten() for g in g_bc]).mean()
+                    if torch.isfinite(top) and torch.isfinite(mean) and mean > 0:
+                        a = config.balance_alpha
+                        balance = (1 - a) * balance + a * float(top / mean)
+                    for p, gp, gb in zip(params, g_pde, g_bc):
+                        p.grad = gp + balance * gb
+                    loss = pde + balance * bc
+                else:
+                    if pde is None:
+                        loss = bc
+                    elif bc is None:
+                        loss = pde
+                    else:
+                        loss = pde + balance * bc
+                    loss.backward()
+                if config.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in params)
+                if not grads_ok:
+                    raise NonFiniteLossError(
+                        f"non-finite gradient at step {step}; the run stopped and kept its last "
+                        f"good checkpoint in {out}")
+                optim.step()
+                done = step + 1
+                last = {"loss": loss.item(), "pde": None if pde is None else pde.item(),
+                        "boundary": None if bc is None else bc.item(),
+                        "boundary_weight": balance}
+                if done % config.log_every == 0 or done == total:
+                    row = {"step": done, "phase": "pretrain" if batch.pretrain else "train",
+                           "tau_max": batch.tau_max, "lr": lr, "wall_s": round(wall(), 3), **last}
+                    log.writerow(row)
+                    log_fh.flush()
+                    if tb is not None:
+                        for k, v in last.items():
+                            if v is not None:
+                                tb.add_scalar(k, v, done)
+                if bar is not None:
+                    bar.update(1)
+                    if done % 10 == 0:
+                        bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()
+                                         if v is not None}, refresh=False)
+                if done % config.checkpoint_every == 0 or done == total or \
+                        (config.snapshot_every and done % config.snapshot_every == 0):
+                    checkpoint(done)
+    finally:
+        log_fh.close()
+        if tb is not None:
+            tb.close()
+    steps_done = max(start, total)
+    final = last or _state_losses(out)
+    return TrainResult(vf, out, steps_done, wall(), final, resumed_from)
+
+
+def _state_losses(out: Path) -> dict:
+    try:
+        return json.loads((out / "state.json").read_text()).get("losses", {})
+    except (OSError, json.JSONDecodeError):
+        return {}
+

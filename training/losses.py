@@ -1,0 +1,72 @@
+"""DeepReach losses as pure functions (no state, no module); shapes in each docstring.
+
+With time-to-go ``tau`` and ``V(x, 0) = l(x)``, the value of both the avoid and the reach tube
+solves the Hamilton-Jacobi-Bellman variational inequality
+
+    max( dV/dtau - H(x, dV/dx),  V - l(x) ) = 0,
+
+where ``H(x, p) = max_u <p, f(x, u)>`` for avoid and ``min_u`` for reach (the system's
+:meth:`~hj_envs.system.ControlAffineSystem.hamiltonian` chooses by mode). Derivation: in forward
+time ``t = -tau`` the tube satisfies ``min(dV/dt + H, l - V) = 0``; substituting
+``dV/dt = -dV/dtau`` and negating gives the form above. Check on the 2-D single integrator (reach,
+``||u|| <= 1``): outside the tube ``V = ||x|| - tau - R`` has ``dV/dtau = -1`` and
+``H = -||dV/dx|| = -1``, so the first term is 0 and ``V - l = -tau <= 0``
+(``tests/test_training_losses.py`` asserts this numerically, and that ``+H`` does not vanish).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from hj_envs.system import ControlAffineSystem
+
+__all__ = ["boundary_loss", "hjb_residual", "pde_loss", "reduce"]
+
+
+def hjb_residual(
+    system: ControlAffineSystem,
+    x: torch.Tensor,
+    value: torch.Tensor,
+    grad_x: torch.Tensor,
+    dv_dtau: torch.Tensor,
+    target: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Pointwise HJB-VI residual ``max(dV/dtau - H(x, dV/dx), V - l(x))``.
+
+    Args:
+        system: supplies ``H`` (mode-dependent) and ``l``.
+        x: states ``[B, n]``. value: ``V(x, tau)`` ``[B]``. grad_x: ``dV/dx`` ``[B, n]``.
+        dv_dtau: ``dV/dtau`` ``[B]``. target: ``l(x)`` ``[B]`` (computed when None).
+
+    Returns:
+        ``[B]``: zero where ``V`` solves the VI.
+    """
+    if value.shape != x.shape[:1] or dv_dtau.shape != x.shape[:1] or grad_x.shape != x.shape:
+        raise ValueError(f"hjb_residual: shapes x {tuple(x.shape)}, value {tuple(value.shape)}, "
+                         f"grad {tuple(grad_x.shape)}, dv_dtau {tuple(dv_dtau.shape)} disagree")
+    lx = system.target(x) if target is None else target
+    ham = system.hamiltonian(x, grad_x)
+    return torch.maximum(dv_dtau - ham, value - lx)
+
+
+def reduce(r: torch.Tensor, norm: str = "l1") -> torch.Tensor:
+    """``mean |r|`` (``"l1"``, DeepReach's choice) or ``mean r^2`` (``"l2"``): ``[B] -> []``."""
+    if norm == "l1":
+        return r.abs().mean()
+    if norm == "l2":
+        return (r * r).mean()
+    raise ValueError(f"unknown loss norm {norm!r}; known: 'l1', 'l2'")
+
+
+def pde_loss(system: ControlAffineSystem, x: torch.Tensor, value: torch.Tensor,
+             grad_x: torch.Tensor, dv_dtau: torch.Tensor, norm: str = "l1",
+             target: torch.Tensor | None = None) -> torch.Tensor:
+    """``reduce(hjb_residual(...))``: scalar ``[]``."""
+    return reduce(hjb_residual(system, x, value, grad_x, dv_dtau, target), norm)
+
+
+def boundary_loss(value0: torch.Tensor, target: torch.Tensor, norm: str = "l1") -> torch.Tensor:
+    """Terminal-condition loss ``reduce(V(x, 0) - l(x))``: ``[B], [B] -> []`` (vanilla form)."""
+    if value0.shape != target.shape:
+        raise ValueError(f"boundary_loss: shapes {tuple(value0.shape)} and {tuple(target.shape)}")
+    return reduce(value0 - target, norm)

@@ -1,0 +1,64 @@
+"""Collocation sampling with a time curriculum.
+
+Step ``k`` of a run with ``P`` pretraining steps (``P = 0`` for ``exact``) and ``C`` curriculum
+steps draws, from one seeded ``torch.Generator`` (CPU, so every device sees the same numbers):
+
+* pretraining (``k < P``): ``points`` states uniform over the domain, all at ``tau = 0``, for the
+  boundary loss only;
+* training: ``points`` states uniform over the domain with ``tau ~ U(0, tau_max)``,
+  ``tau_max = T min(1, (k - P + 1) / C)`` (``T`` from the start when ``C = 0``), plus
+  ``boundary_points`` states at ``tau = 0`` for ``vanilla`` / ``residual``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from hj_envs.system import ControlAffineSystem
+from training.config import TrainConfig
+
+__all__ = ["Batch", "Sampler", "tau_max_at"]
+
+
+@dataclass
+class Batch:
+    """One step's samples: ``x [B, n]``, ``tau [B]`` (None in pretraining), ``x0 [B0, n]`` at
+    ``tau = 0`` (None for ``exact`` after pretraining)."""
+
+    x: torch.Tensor | None
+    tau: torch.Tensor | None
+    x0: torch.Tensor | None
+    pretrain: bool
+    tau_max: float
+
+
+def tau_max_at(config: TrainConfig, horizon: float, step: int) -> float:
+    """Largest sampled time-to-go at global step ``step`` (0 during pretraining)."""
+    k = step - config.effective_pretrain_steps
+    if k < 0:
+        return 0.0
+    if config.curriculum_steps == 0:
+        return float(horizon)
+    return float(horizon) * min(1.0, (k + 1) / config.curriculum_steps)
+
+
+class Sampler:
+    """Seeded sampler of :class:`Batch` es (module docstring); ``generator`` is checkpointed."""
+
+    def __init__(self, system: ControlAffineSystem, config: TrainConfig):
+        self.system, self.config = system, config
+        # a stream separate from the initialisation's (which uses seed itself)
+        self.generator = torch.Generator().manual_seed(int(config.seed) * 2654435761 % 2**63 + 1)
+
+    def sample(self, step: int) -> Batch:
+        cfg, sysm, g = self.config, self.system, self.generator
+        if step < cfg.effective_pretrain_steps:
+            return Batch(None, None, sysm.sample_domain(cfg.points, g), True, 0.0)
+        tmax = tau_max_at(cfg, sysm.horizon, step)
+        x = sysm.sample_domain(cfg.points, g)
+        tau = torch.rand(cfg.points, generator=g) * tmax
+        x0 = sysm.sample_domain(cfg.boundary_points, g) if cfg.parameterization != "exact" \
+            else None
+        return Batch(x, tau, x0, False, tmax)
