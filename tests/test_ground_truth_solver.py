@@ -108,3 +108,50 @@ def test_hjr_ground_truth_cli_writes_a_loadable_file(tmp_path, capsys):
     assert np.all(vf.values[-1] <= -0.25 + 2.0 / 40)
     assert main(["ground-truth", "multi-vehicle-collision", "--grid", "5", "--out",
                  str(tmp_path / "x.npz")]) == 2
+
+
+class _Pushed1D:
+    """Factory of a 1-D user system ``x' = u + d`` with a disturbance (not in the registry)."""
+
+    @staticmethod
+    def make(mode: str, u_max: float, d_max: float):
+        from hj_envs.sets import Box
+        from hj_envs.system import ControlAffineSystem
+
+        class Pushed(ControlAffineSystem):
+            name = "pushed-1d"
+            state_names = ("x",)
+            control_names = ("u",)
+
+            def __init__(self):
+                self._setup(mode=mode, horizon=1.0, control_set=Box([-u_max], [u_max]),
+                            domain=((-1.0,), (1.0,)), disturbance_set=Box([-d_max], [d_max]))
+
+            def drift(self, s, ops):
+                return [0.0]
+
+            def control_matrix(self, s, ops):
+                return [[1.0]]
+
+            def disturbance_matrix(self, s, ops):
+                return [[1.0]]
+
+            def target_columns(self, s, ops):
+                return ops.abs(s[0]) - 0.25
+
+            def params(self):
+                return {}
+
+        return Pushed()
+
+
+@pytest.mark.parametrize("mode,u_max,d_max", [("reach", 1.0, 0.5), ("avoid", 0.5, 1.0)])
+def test_disturbance_opposes_the_control(mode, u_max, d_max):
+    """Reach with |u| <= 1 against |d| <= 0.5, or avoid with |u| <= 0.5 against |d| <= 1: either
+    way the net closing speed is 0.5, so V(x, tau) = max(|x| - 0.5 tau, 0) - 0.25."""
+    system = _Pushed1D.make(mode, u_max, d_max)
+    vf = solve(system, grid_points=81, times=3)
+    x = vf.axes()[0]
+    for k, t in enumerate(vf.taus):
+        exact = np.maximum(np.abs(x) - 0.5 * t, 0) - 0.25
+        assert np.abs(vf.values[k] - exact).max() < 2.0 / 80, (k, t)
