@@ -17,7 +17,6 @@ probability); the margin absorbs the look-ahead's discretisation. ``info`` gains
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -34,52 +33,35 @@ __all__ = ["SafetyFilterWrapper", "delta_from_certificate"]
 
 
 def delta_from_certificate(certificate: Any, value_function: ValueFunction | None = None) -> float:
-    """The verified level from a certificate: a number, an object with ``.delta``, a mapping with
-    ``"delta"``, or the path of a certificate JSON file. A certificate that records the value
-    function's fingerprint or system must match ``value_function``; a non-converged, uncertified
-    result is refused."""
+    """The verified level from a certificate: a number, a
+    :class:`~safety_filter.verify.VerificationResult`, a certificate dict, or the path of a
+    certificate JSON file. A certificate must be certified (an uncertified, non-converged result is
+    refused) and, when it records a binding and ``value_function`` is given, bound to exactly that
+    value function and its system."""
+    from safety_filter.certificate import check_binding, load_certificate
+
     if isinstance(certificate, (str, os.PathLike)):
-        with open(certificate, encoding="utf-8") as fh:
-            certificate = json.load(fh)
+        certificate = load_certificate(certificate, value_function)
     if isinstance(certificate, (int, float)):
-        delta = float(certificate)
-        record: Mapping = {}
+        delta, record = float(certificate), None
     elif isinstance(certificate, Mapping):
         record = certificate
         delta = float(record["delta"])
     elif hasattr(certificate, "delta"):
-        record = certificate.to_dict() if hasattr(certificate, "to_dict") else {}
-        if getattr(certificate, "converged", True) is False and not getattr(
-                certificate, "certified", False):
-            raise ValueError("the verification did not converge: it certifies no level")
+        record = certificate.to_dict() if hasattr(certificate, "to_dict") else None
         delta = float(certificate.delta)
     else:
         raise TypeError(f"cannot read a certified level from {type(certificate).__name__}")
-    if record:
-        if record.get("converged") is False and not record.get("certified", False):
-            raise ValueError("the certificate says the verification did not converge")
-        _check_binding(record, value_function)
+    if record is not None:
+        if record.get("certified") is False or (
+                "certified" not in record and record.get("converged") is False):
+            raise ValueError("the verification did not converge: it certifies no level")
+        if value_function is not None and "value_function" in record and "system" in record:
+            check_binding(dict(record), value_function)
     if not np.isfinite(delta):
-        raise ValueError(f"certified level must be finite, got {delta}")
+        raise ValueError(f"certified level must be finite, got {delta} (a level of -inf/+inf "
+                         "gives the filter no boundary to protect)")
     return delta
-
-
-def _check_binding(record: Mapping, vf: ValueFunction | None) -> None:
-    if vf is None:
-        return
-    bound = record.get("value_function") or {}
-    sha = bound.get("sha256") if isinstance(bound, Mapping) else None
-    if sha is not None:
-        mine = vf.fingerprint().get("sha256")
-        if mine is not None and mine != sha:
-            raise ValueError("certificate is for another value function (sha256 differs)")
-    spec = record.get("system")
-    if isinstance(spec, Mapping) and "name" in spec:
-        from hj_envs.system import _canon
-
-        if _canon(dict(spec)) != _canon(vf.system.spec()):
-            raise ValueError(f"certificate is for system {spec}, the value function's is "
-                             f"{vf.system.spec()}")
 
 
 class SafetyFilterWrapper(gym.Wrapper):

@@ -95,8 +95,9 @@ def test_certificate_forms_and_mismatches():
     assert delta_from_certificate({"delta": -0.1, "converged": True}) == -0.1
     with pytest.raises(ValueError, match="converge"):
         delta_from_certificate({"delta": 0.1, "converged": False})
-    with pytest.raises(ValueError, match="another value function"):
-        delta_from_certificate({"delta": 0.1, "value_function": {"sha256": "00"}}, vf)
+    with pytest.raises(ValueError, match="does not belong"):
+        delta_from_certificate({"delta": 0.1, "value_function": {"sha256": "00"},
+                                "system": system.spec()}, vf)
     other = analytic_value_function(SingleIntegrator(dim=2, mode="reach"))
     with pytest.raises(ValueError, match="value function is for"):
         SafetyFilterWrapper(env, other, 0.0)
@@ -133,3 +134,22 @@ def test_filter_works_with_stable_baselines3():
         if term or trunc:
             break
     assert sum(costs) == 0.0
+
+
+def test_filter_from_a_verification_certificate_file(tmp_path):
+    from safety_filter import RolloutConfig, verify
+
+    env, system = avoid_env()
+    vf = analytic_value_function(system)
+    result = verify(vf, epsilon=0.05, beta=1e-3, seed=0, rollout_config=RolloutConfig(dt=0.05),
+                    progress=False, dt_check_samples=0)
+    assert result.certified and abs(result.delta) < 0.05  # exact V: delta-hat ~ 0
+    path = tmp_path / "cert.json"
+    result.to_json(path)
+    filtered = SafetyFilterWrapper(env, vf, str(path), margin=0.01)
+    assert filtered.delta == pytest.approx(result.delta)
+    costs, active = run_episode(filtered, np.array([1.0, 0.0], dtype=np.float32))
+    assert costs.sum() == 0.0 and active.any()
+    other = analytic_value_function(SingleIntegrator(dim=2, mode="avoid", radius=0.3))
+    with pytest.raises(ValueError):
+        delta_from_certificate(str(path), other)
