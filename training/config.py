@@ -42,6 +42,8 @@ class TrainConfig:
     target_smoothing: float = _f(0.0, "relative step h of a central-difference dl/dx in the PDE "
                                       "loss (0: exact dl/dx); selects the viscosity solution "
                                       "at kinks of l")
+    target_smoothing_final: float = _f(-1.0, "target_smoothing at the last step, linear in the "
+                                             "step (-1: constant)")
     points: int = _f(65000, "collocation points (x, tau) per step")
     boundary_points: int = _f(10000, "extra points at tau = 0 for the boundary loss "
                                      "(vanilla/residual)")
@@ -88,6 +90,8 @@ class TrainConfig:
              "finite and non-zero")
         need(0 < self.balance_alpha <= 1, "balance_alpha must be in (0, 1]")
         need(0 <= self.target_smoothing < 1, "target_smoothing must be in [0, 1)")
+        need(self.target_smoothing_final == -1.0 or 0 <= self.target_smoothing_final < 1,
+             "target_smoothing_final must be -1 or in [0, 1)")
         need(self.grad_clip >= 0 and self.boundary_weight >= 0,
              "grad_clip and boundary_weight must be >= 0")
         need(self.parameterization == "vanilla" or self.output_offset == 0.0,
@@ -98,6 +102,13 @@ class TrainConfig:
     @property
     def effective_pretrain_steps(self) -> int:
         return 0 if self.parameterization == "exact" else self.pretrain_steps
+
+    def target_smoothing_at(self, step: int) -> float:
+        """The PDE loss's ``dl/dx`` smoothing step at global step ``step`` (linear schedule)."""
+        if self.target_smoothing_final < 0:
+            return self.target_smoothing
+        frac = min(1.0, max(0.0, (step - self.effective_pretrain_steps) / max(1, self.steps)))
+        return self.target_smoothing + frac * (self.target_smoothing_final - self.target_smoothing)
 
     @property
     def total_steps(self) -> int:

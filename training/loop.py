@@ -227,7 +227,7 @@ def train(
                 terms: dict[str, torch.Tensor | None] = {"pde": None, "boundary": None}
                 if not batch.pretrain:
                     x, tau = batch.x.to(device), batch.tau.to(device)
-                    v, gx, gt = vf.value_gradient_dtau(x, tau, config.target_smoothing)
+                    v, gx, gt = vf.value_gradient_dtau(x, tau, config.target_smoothing_at(step))
                     terms["pde"] = pde_loss(system, x, v, gx, gt, config.loss_norm)
                 if batch.x0 is not None:
                     x0 = batch.x0.to(device)

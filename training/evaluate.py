@@ -1,0 +1,88 @@
+"""Scoring trained value functions against the truth.
+
+* :func:`analytic_error`: ``mean`` / ``max |V - V_true|`` over ``n`` uniform ``(x, tau)`` (for
+  systems with a closed-form value, e.g. the single integrator).
+* :func:`brt_scores`: IoU of the BRT ``{V(x, T) <= 0}`` and the false-safe fraction against a grid
+  ground truth (:mod:`hj_envs.ground_truth`, :mod:`hj_envs.metrics`), Monte-Carlo over the domain.
+* :func:`ground_truth`: solve (hj_reachability) and cache a grid ground truth.
+
+``python -m training.evaluate RUN_DIR [--grid 101]`` prints the scores of a run as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from hj_envs.system import ControlAffineSystem
+from hj_envs.value import ValueFunction
+
+__all__ = ["analytic_error", "brt_scores", "ground_truth"]
+
+
+def analytic_error(vf: ValueFunction, truth: ValueFunction, n: int = 10000, seed: int = 0
+                   ) -> dict:
+    """``{"mean", "max"}`` of ``|V - V_true|`` over ``n`` uniform states and ``tau ~ U(0, T)``."""
+    system = vf.system
+    g = torch.Generator().manual_seed(int(seed))
+    x = system.sample_domain(n, g)
+    tau = torch.rand(n, generator=g) * system.horizon
+    with torch.no_grad():
+        e = (vf.value(x, tau) - truth.value(x, tau)).abs()
+    return {"mean": e.mean().item(), "max": e.max().item(), "n": n, "seed": seed}
+
+
+def ground_truth(system: ControlAffineSystem, grid_points: int = 101,
+                 cache_dir: str | Path = "runs/ground-truth"):
+    """A :class:`~hj_envs.ground_truth.GridValueFunction` for ``system`` (cached on disk)."""
+    from hj_envs.ground_truth import load_ground_truth, solve
+
+    name = f"{system.name}-{system.mode}-{grid_points}"
+    path = Path(cache_dir) / f"{name}.npz"
+    if path.exists():
+        gt = load_ground_truth(path)
+        if gt.system.same_as(system):
+            return gt
+    gt = solve(system, grid_points=grid_points, times=11)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    gt.save(path)
+    return gt
+
+
+def brt_scores(vf: ValueFunction, truth: ValueFunction, n_samples: int = 200_000, seed: int = 0
+               ) -> dict:
+    """IoU / false-safe / false-unsafe at ``tau = T`` (:func:`hj_envs.metrics.compare_sets`)."""
+    from hj_envs.metrics import compare_sets
+
+    with torch.no_grad():
+        res = compare_sets(vf, truth, n_samples=n_samples, seed=seed)
+    return {"iou": res.iou, "false_safe": res.false_safe, "false_unsafe": res.false_unsafe,
+            "learned_brt_fraction": res.learned_brt_fraction,
+            "true_brt_fraction": res.true_brt_fraction, "n_samples": n_samples, "seed": seed}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from training.io import load_value_function
+
+    p = argparse.ArgumentParser(description="score a trained value function")
+    p.add_argument("path", help="run dir / model json")
+    p.add_argument("--grid", type=int, default=101, help="ground-truth grid points per dim")
+    p.add_argument("--samples", type=int, default=200_000)
+    args = p.parse_args(argv)
+    vf = load_value_function(args.path)
+    out: dict = {"path": args.path, "train": vf.metadata.get("train", {}).get("step")}
+    if vf.system.name == "single-integrator":
+        from hj_envs.systems import analytic_value_function
+
+        out["value_error"] = analytic_error(vf, analytic_value_function(vf.system))
+    if vf.system.state_dim <= 4:
+        out["brt"] = brt_scores(vf, ground_truth(vf.system, args.grid), args.samples)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
