@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "hj_envs.ground_truth.cli",
     "training.cli",
     "safety_filter.cli",
+    "safety_filter.demo",
 )
 
 
