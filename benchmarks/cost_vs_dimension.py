@@ -140,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--full", action="store_true",
                     help="full settings: N=51, 3000 training steps at 4000 points, eps=1e-3, "
                          "beta=1e-16 (the paper's), dt=0.0025")
+    ap.add_argument("--replot", metavar="JSON",
+                    help="only redraw the PNG and table from a JSON this script wrote")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "figures"
                                           / "cost_vs_dimension.png"))
     args = ap.parse_args(argv)
@@ -147,6 +149,14 @@ def main(argv: list[str] | None = None) -> int:
         args.grid, args.steps, args.points = 51, 3000, 4000
         args.epsilon, args.beta, args.dt = 1e-3, 1e-16, 0.0025
     neural_dims = args.neural_dims or args.dims
+    if args.replot:
+        record = json.loads(Path(args.replot).read_text())
+        for k in ("grid", "steps", "epsilon", "beta"):
+            setattr(args, k, record["settings"][k])
+        _print_table(record["grid"], record["neural"])
+        _plot(record["grid"], record["neural"], args, Path(args.out))
+        print(f"wrote {args.out}")
+        return 0
 
     grid_rows = []
     for d in args.dims:
@@ -225,11 +235,17 @@ def _plot(grid_rows: list[dict], neural_rows: list[dict], args, out: Path) -> No
     ok = [r for r in grid_rows if "error" not in r]
     if ok:
         dims = [r["dim"] for r in ok]
-        t = [r["steady_s"] if r.get("steady_s") is not None else r["first_s"] for r in ok]
-        ax_t.semilogy(dims, t, "o-", label=f"grid solve ({args.grid}^n points)")
+        t = [r["first_s"] for r in ok]  # one solve each, JAX compilation included
+        ax_t.semilogy(dims, t, "o-", color="C0",
+                      label=f"grid solve ({args.grid}^n points, incl. JIT)")
+        steady = [(r["dim"], r["steady_s"]) for r in ok if r.get("steady_s") is not None]
+        if steady:
+            ax_t.semilogy(*zip(*steady), "x--", color="C0", alpha=0.6,
+                          label="grid solve, second call (compiled)")
         ax_m.semilogy(dims, [max(r["peak_mib"] - r["baseline_mib"], 1e-1) for r in ok], "o-",
-                      label="grid solve: peak RSS above baseline")
-        ax_m.semilogy(dims, [r["values_mib"] for r in ok], "s--", label="grid values stored")
+                      color="C0", label="grid solve: peak RSS above baseline")
+        ax_m.semilogy(dims, [r["values_mib"] for r in ok], "s--", color="C0", alpha=0.6,
+                      label="grid values stored (float32)")
         # extrapolate the exponential growth one and two dims beyond the last solved one
         if len(ok) >= 2 and t[-2] > 0:
             rate = t[-1] / t[-2]
