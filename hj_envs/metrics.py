@@ -18,8 +18,9 @@ For a learned ``V`` against the truth ``V*`` (another value function, or a predi
   and in the state space's units (``fraction * prod(high - low)``).
 
 All estimates are means of indicators over ``n_samples`` states drawn uniformly from the domain box
-with a ``torch.Generator`` seeded by ``seed`` (same seed, same states), evaluated in batches of
-``batch_size``. The standard error of a fraction ``p`` is ``sqrt(p (1 - p) / n_samples)``.
+with a ``torch.Generator`` seeded by ``seed`` (same seed, same states on the same device),
+evaluated in batches of ``batch_size`` on ``device`` (default CPU). The standard error of a
+fraction ``p`` is ``sqrt(p (1 - p) / n_samples)``.
 """
 
 from __future__ import annotations
@@ -141,6 +142,7 @@ def compare_sets(
     seed: int = 0,
     tau: float | None = None,
     batch_size: int = 65536,
+    device: torch.device | str | None = None,
 ) -> SetComparison:
     """IoU, false-safe / false-unsafe fractions and volumes of ``learned`` against ``truth``.
 
@@ -150,6 +152,7 @@ def compare_sets(
         delta: if given, also score the recovered set (level ``delta`` instead of 0).
         n_samples, seed, batch_size: the Monte-Carlo sample (uniform over the domain box).
         tau: time-to-go of the comparison (default: the system's horizon).
+        device: where the states are sampled and evaluated (default CPU).
     """
     system = learned.system
     t = _horizon(learned, system, tau)
@@ -157,7 +160,7 @@ def compare_sets(
     counts = dict(inter=0, union=0, fs=0, fu=0, a=0, a_true=0, b=0, b_true=0,
                   r=0, r_inter=0, r_union=0, r_fs=0, r_fu=0)
     dtype = torch.float32
-    for x in sample_batches(system, n_samples, seed, batch_size, dtype=dtype):
+    for x in sample_batches(system, n_samples, seed, batch_size, dtype=dtype, device=device):
         b_l, b_t = in_brt(learned, x, t), in_brt(truth, x, t)
         a_l = _in_assured(learned, x, t, 0.0, mode)
         a_t = _in_assured(truth, x, t, 0.0, mode)
@@ -197,12 +200,13 @@ def compare_sets(
 
 
 def brt_iou(a: SetLike, b: SetLike, n_samples: int = 200_000, seed: int = 0,
-            tau: float | None = None, batch_size: int = 65536) -> float:
+            tau: float | None = None, batch_size: int = 65536,
+            device: torch.device | str | None = None) -> float:
     """``vol(B_a ∩ B_b) / vol(B_a ∪ B_b)`` for the BRTs ``{V <= 0}`` (or predicates) at ``tau``."""
     system = _system_of(a, b)
     t = _horizon(a, system, tau)
     inter = union = 0
-    for x in sample_batches(system, n_samples, seed, batch_size):
+    for x in sample_batches(system, n_samples, seed, batch_size, device=device):
         ia, ib = in_brt(a, x, t), in_brt(b, x, t)
         inter += int((ia & ib).sum())
         union += int((ia | ib).sum())
@@ -211,19 +215,20 @@ def brt_iou(a: SetLike, b: SetLike, n_samples: int = 200_000, seed: int = 0,
 
 def brt_volume_fraction(s: SetLike, system: ControlAffineSystem | None = None,
                         n_samples: int = 200_000, seed: int = 0, tau: float | None = None,
-                        level: float = 0.0, batch_size: int = 65536) -> float:
+                        level: float = 0.0, batch_size: int = 65536,
+                        device: torch.device | str | None = None) -> float:
     """Fraction of the domain volume in ``{V(x, tau) <= level}`` (or the predicate's set)."""
     system = system if system is not None else _system_of(s)
     t = _horizon(s, system, tau)
     hits = 0
-    for x in sample_batches(system, n_samples, seed, batch_size):
+    for x in sample_batches(system, n_samples, seed, batch_size, device=device):
         hits += int(in_brt(s, x, t, level).sum())
     return hits / int(n_samples)
 
 
 def set_volumes(learned: ValueFunction, truth: SetLike | None = None, delta: float | None = None,
                 n_samples: int = 200_000, seed: int = 0, tau: float | None = None,
-                batch_size: int = 65536) -> dict:
+                batch_size: int = 65536, device: torch.device | str | None = None) -> dict:
     """Domain fractions and volumes of the learned, recovered (given ``delta``) and true assured
     sets (safe set for avoid, reach set for reach). Keys: ``learned_fraction``,
     ``recovered_fraction``, ``true_fraction`` (None when not asked) and the same ``*_volume``."""
@@ -231,7 +236,7 @@ def set_volumes(learned: ValueFunction, truth: SetLike | None = None, delta: flo
     t = _horizon(learned, system, tau)
     mode = system.mode
     c = {"learned": 0, "recovered": 0, "true": 0}
-    for x in sample_batches(system, n_samples, seed, batch_size):
+    for x in sample_batches(system, n_samples, seed, batch_size, device=device):
         v = learned.value(x, t)
         c["learned"] += int((v > 0 if mode == "avoid" else v < 0).sum())
         if delta is not None:
@@ -249,7 +254,8 @@ def set_volumes(learned: ValueFunction, truth: SetLike | None = None, delta: flo
 
 
 def value_error(a: ValueFunction, b: ValueFunction, n_samples: int = 100_000, seed: int = 0,
-                tau: float | None = None, batch_size: int = 65536) -> dict:
+                tau: float | None = None, batch_size: int = 65536,
+                device: torch.device | str | None = None) -> dict:
     """Statistics of ``V_a(x, tau) - V_b(x, tau)`` over uniform states.
 
     With ``tau=None`` each sample also draws its own ``tau`` uniformly in ``[0, T]`` (``T`` the
@@ -261,9 +267,10 @@ def value_error(a: ValueFunction, b: ValueFunction, n_samples: int = 100_000, se
     gen_tau = torch.Generator().manual_seed(int(seed) + 1_000_003)
     s_abs = s_sq = s = 0.0
     m = 0.0
-    for x in sample_batches(system, n_samples, seed, batch_size, dtype=torch.float64):
+    for x in sample_batches(system, n_samples, seed, batch_size, dtype=torch.float64,
+                            device=device):
         if tau is None:
-            t = T * torch.rand(x.shape[0], generator=gen_tau, dtype=x.dtype)
+            t = T * torch.rand(x.shape[0], generator=gen_tau, dtype=x.dtype).to(x.device)
         else:
             t = float(tau)
         d = a.value(x, t).double() - b.value(x, t).double()
@@ -321,17 +328,18 @@ def policy_rollout(
 def sample_in_set(
     vf: ValueFunction, n: int, seed: int = 0, level: float = 0.0, tau: float | None = None,
     assured: bool = True, max_draws: int = 10_000_000, batch_size: int = 65536,
+    device: torch.device | str | None = None,
 ) -> torch.Tensor:
     """``n`` states uniform over ``{V(x, tau) > level}`` (avoid, assured) / ``{V < level}``
     (reach, assured), or over the BRT ``{V <= level}`` with ``assured=False``, by rejection."""
     system = vf.system
     t = float(system.horizon if tau is None else tau)
     out, have, drawn = [], 0, 0
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator(device=device if device is not None else "cpu").manual_seed(int(seed))
     while have < n:
         if drawn >= max_draws:
             raise ValueError(f"fewer than {n} of {drawn} draws fell in the set (level {level})")
-        x = system.sample_domain(batch_size, generator=gen)
+        x = system.sample_domain(batch_size, generator=gen, device=device)
         drawn += batch_size
         v = vf.value(x, t)
         if assured:
