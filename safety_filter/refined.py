@@ -168,17 +168,23 @@ def _fit_predictor(x: torch.Tensor, cost: torch.Tensor, system, seed: int, hidde
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     loss = torch.tensor(math.nan)
-    with torch.enable_grad():
-        for _ in range(epochs):
-            opt.zero_grad()
-            loss = ((model(xs) - target) ** 2).mean()
-            loss.backward()
-            opt.step()
-            sched.step()
+    # a tiny model: one thread is faster than a contended pool (restored afterwards)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.enable_grad():
+            for _ in range(epochs):
+                opt.zero_grad()
+                loss = ((model(xs) - target) ** 2).mean()
+                loss.backward()
+                opt.step()
+                sched.step()
+    finally:
+        torch.set_num_threads(threads)
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    return model, {"final_mse_standardised": float(loss), "cost_mean": float(mu),
+    return model, {"final_mse_standardised": float(loss.detach()), "cost_mean": float(mu),
                    "cost_std": float(sd)}
 
 

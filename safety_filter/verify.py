@@ -50,8 +50,9 @@ __all__ = [
     "level_mask", "local_executor", "run_shard", "verify",
 ]
 
-#: give up on a level set after this many candidates per requested sample with none accepted
-MAX_DRAWS_PER_SAMPLE = 200
+#: default smallest acceptance rate of rejection sampling; below it the level set is treated as
+#: numerically empty (its recovered set is then empty and nothing is certified)
+MIN_ACCEPTANCE = 1e-3
 
 
 class EmptyLevelSetError(RuntimeError):
@@ -101,6 +102,7 @@ class ShardTask:
     seed: int
     dtype: str = "float32"
     device: str = "cpu"
+    min_acceptance: float = MIN_ACCEPTANCE
 
 
 @dataclass
@@ -121,12 +123,16 @@ class ShardOutcome:
 def sample_level_set(vf, n: int, level: float, generator: torch.Generator,
                      dtype: torch.dtype, device: torch.device | str,
                      region: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                     max_batch: int = 262144):
+                     max_batch: int = 262144, min_acceptance: float = MIN_ACCEPTANCE):
     """Rejection-sample ``n`` states uniform on ``{x in X : V(x, T) > level}`` (reach: ``<``).
 
     ``X`` is the system's domain box, restricted by ``region(x: [B, n]) -> [B] bool`` when given.
-    Returns ``(x [n, dim], V(x, T) [n], candidates drawn, candidates accepted)``.
+    Raises :class:`EmptyLevelSetError` once more than ``max(n, 100) / min_acceptance`` candidates
+    were drawn without finding ``n`` states (the set then holds less than about
+    ``min_acceptance`` of the domain). Returns ``(x [n, dim], V(x, T) [n], candidates drawn,
+    candidates accepted)``.
     """
+    budget = max(n, 100) / float(min_acceptance)
     system = vf.system
     T = system.horizon
     xs, vs = [], []
@@ -145,10 +151,11 @@ def sample_level_set(vf, n: int, level: float, generator: torch.Generator,
         xs.append(cand[keep][:need])
         vs.append(v[keep][:need])
         have += int(xs[-1].shape[0])
-        if accepted == 0 and drawn >= MAX_DRAWS_PER_SAMPLE * max(n, 1000):
+        if have < n and drawn >= budget:
             raise EmptyLevelSetError(
-                f"no state with V(x, T) {'>' if system.mode == 'avoid' else '<'} {level:.6g} among "
-                f"{drawn} candidates: the level set is numerically empty")
+                f"only {accepted} states with V(x, T) {'>' if system.mode == 'avoid' else '<'} "
+                f"{level:.6g} among {drawn} candidates (acceptance below {min_acceptance:g}): "
+                "the level set is numerically empty")
     return torch.cat(xs), torch.cat(vs), drawn, accepted
 
 
@@ -159,7 +166,8 @@ def run_shard(vf, task: ShardTask, config: RolloutConfig,
     dtype = getattr(torch, task.dtype)
     gen = torch.Generator(device=task.device)
     gen.manual_seed(task.seed)
-    x, v, drawn, acc = sample_level_set(vf, task.n, task.level, gen, dtype, task.device, region)
+    x, v, drawn, acc = sample_level_set(vf, task.n, task.level, gen, dtype, task.device, region,
+                                        min_acceptance=task.min_acceptance)
     res = rollout(vf, x, config)
     fv = v[res.failed]
     if fv.numel() == 0:
@@ -394,12 +402,13 @@ def _resolve_executor(executor) -> tuple[Executor, str]:
 
 
 def shard_tasks(n: int, shard_size: int, iteration: int, level: float, seed: int,
-                dtype: torch.dtype, device) -> list[ShardTask]:
+                dtype: torch.dtype, device, min_acceptance: float = MIN_ACCEPTANCE
+                ) -> list[ShardTask]:
     """Split ``n`` samples into shards of ``shard_size`` (the last one smaller)."""
     sizes = [shard_size] * (n // shard_size) + ([n % shard_size] if n % shard_size else [])
     dname = str(dtype).replace("torch.", "")
     return [ShardTask(iteration, j, s, float(level), derive_seed(seed, iteration, j), dname,
-                      str(device)) for j, s in enumerate(sizes)]
+                      str(device), float(min_acceptance)) for j, s in enumerate(sizes)]
 
 
 def verify(
@@ -423,6 +432,7 @@ def verify(
     dtype: torch.dtype = torch.float32,
     progress: bool = True,
     journal: str | None = None,
+    min_acceptance: float = MIN_ACCEPTANCE,
 ) -> VerificationResult:
     """Run Algorithm 1 (see the module docstring) on ``vf`` and return a :class:`VerificationResult`.
 
@@ -443,6 +453,8 @@ def verify(
         system: if given, must be the same system as ``vf.system`` (else ``ValueError``).
         region: optional restriction of the domain ``X`` (``[B, n] -> [B]`` bool), e.g. a bin.
         device, dtype: where and in which precision samples and rollouts run.
+        min_acceptance: rejection-sampling acceptance below which a level set counts as
+            numerically empty (status ``"empty"``, nothing certified).
         journal: path of a JSONL file recording finished shards; a rerun with the same
             arguments resumes from it (see :class:`Journal`).
     """
@@ -456,6 +468,8 @@ def verify(
     if isinstance(max_iterations, bool) or int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
     M = int(max_iterations)
+    if not (0 < float(min_acceptance) <= 1):
+        raise ValueError(f"min_acceptance must be in (0, 1], got {min_acceptance}")
     if int(shard_size) < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
     config = rollout_config or RolloutConfig()
@@ -490,7 +504,7 @@ def verify(
     last_tested = None
     for i in range(M):
         t0 = time.perf_counter()
-        tasks = shard_tasks(N, int(shard_size), i, level, seed, dtype, device)
+        tasks = shard_tasks(N, int(shard_size), i, level, seed, dtype, device, min_acceptance)
         try:
             outs = run_exec(vf, tasks, config, region, progress, f"verify it {i}")
         except EmptyLevelSetError:
@@ -533,7 +547,7 @@ def verify(
         test_level = level if status != "not_converged" else last_tested[0]
         try:
             xs, _, _, _ = sample_level_set(vf, int(dt_check_samples), test_level, gen, dtype,
-                                           device, region)
+                                           device, region, min_acceptance=min_acceptance)
             dt_info = check_dt(vf, xs, config, dt_tolerance)
         except EmptyLevelSetError:
             dt_info = None

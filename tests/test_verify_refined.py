@@ -1,0 +1,71 @@
+"""The refined (binned) correction recovers more volume than the uniform one, still safely."""
+
+import pytest
+import torch
+
+from hj_envs.systems import SingleIntegrator, analytic_value_function
+from hj_envs.value import ValueFunction
+from safety_filter import RolloutConfig, refined_verify
+
+T = 0.5
+
+
+class _Bump(ValueFunction):
+    """Exact avoid value ``||x|| - R`` plus a bump inside the target: errors in one region only."""
+
+    def __init__(self, base):
+        self.base, self.system = base, base.system
+
+    def value(self, x, tau):
+        d2 = ((x - torch.tensor([0.05, 0.0]).to(x)) ** 2).sum(-1)
+        return self.base.value(x, tau) + 0.45 * torch.exp(-d2 / (2 * 0.08**2))
+
+    def fingerprint(self):
+        return {"kind": "test-bump", "sha256": "1" * 64}
+
+
+@pytest.fixture(scope="module")
+def refined():
+    system = SingleIntegrator(mode="avoid", horizon=T)
+    truth = analytic_value_function(system)
+    poor = _Bump(truth)
+    res = refined_verify(poor, 0.02, 1e-3, seed=0, bins=10, n_train=4000, epochs=300,
+                         volume_samples=100_000, rollout_config=RolloutConfig(dt=0.05),
+                         progress=False, shard_size=400, dt_check_samples=0,
+                         min_acceptance=0.01)
+    return truth, poor, res
+
+
+def test_refined_recovers_more_volume_than_uniform(refined):
+    truth, poor, res = refined
+    assert res.uniform.certified and res.uniform.delta > 0.1  # the bump forces a big shift
+    assert len(res.bins) == 10
+    # a bin whose corrected level set is (numerically) empty is dropped, never certified
+    assert all(r.status in ("converged", "empty") for r in res.bins)
+    assert sum(r.certified for r in res.bins) >= 8
+    assert sum(res.bin_fractions) == pytest.approx(1.0)
+    assert all(0.07 < f < 0.13 for f in res.bin_fractions)  # quantile bins: about 1/10 each
+    # bins far from the bump need no correction at all
+    assert min(r.delta for r in res.bins if r.certified) < 0
+    assert res.refined_fraction > res.uniform_fraction
+    assert res.volume_gain > 0.05
+    d = res.to_dict()
+    assert d["deltas"] == res.deltas and len(d["predictor_sha256"]) == 64
+
+
+def test_refined_recovered_set_is_still_safe(refined):
+    truth, poor, res = refined
+    x = truth.system.sample_domain(100_000, torch.Generator().manual_seed(11))
+    rec = res.recovered_mask(poor, x)
+    assert rec.float().mean().item() == pytest.approx(res.refined_fraction, abs=0.01)
+    unsafe = truth.value(x, T) <= 0
+    assert float(unsafe[rec].float().mean()) <= 0.02
+    assert "bins converged" in res.guarantee
+
+
+def test_refined_bad_input():
+    system = SingleIntegrator(mode="avoid", horizon=T)
+    with pytest.raises(ValueError, match="bins"):
+        refined_verify(analytic_value_function(system), 0.02, 1e-3, bins=0)
+    with pytest.raises(ValueError, match="n_train"):
+        refined_verify(analytic_value_function(system), 0.02, 1e-3, bins=10, n_train=50)
