@@ -139,3 +139,15 @@ def test_fixture_is_the_dubins3d_tube(mode):
     x = system.sample_domain(300, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
     mirrored = x * torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)
     assert torch.allclose(vf.value(x, 1.0), vf.value(mirrored, 1.0), atol=5e-3)
+
+
+def test_unregistered_system_loads_when_given(tmp_path):
+    class MyIntegrator(SingleIntegrator):
+        name = "my-integrator"
+
+    system = MyIntegrator(dim=1)
+    vf = GridValueFunction(system, np.linspace(0, 1, 2 * 9).reshape(2, 9), [0.0, 1.0])
+    npz, _ = vf.save(tmp_path / "mine.npz")
+    assert load_ground_truth(npz, system=MyIntegrator(dim=1)).sha256() == vf.sha256()
+    with pytest.raises(ValueError, match="no registered system"):
+        load_ground_truth(npz)

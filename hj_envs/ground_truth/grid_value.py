@@ -328,12 +328,11 @@ def load_ground_truth(
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{js}: unsupported schema_version {meta.get('schema_version')!r}, "
                          f"expected {SCHEMA_VERSION}")
-    stored = system_from_spec(meta["system"])
-    if system is not None:
-        if not system.same_as(stored):
+    if system is not None:  # compare specs directly: a user's own system need not be registered
+        if _canon(system.spec()) != _canon(meta["system"]):
             raise ValueError(f"{npz} was solved for {meta['system']}, not {system.spec()}")
     else:
-        system = stored
+        system = system_from_spec(meta["system"])
     with np.load(npz, allow_pickle=False) as data:
         values, taus = data["values"], data["taus"]
     grid = meta["grid"]
