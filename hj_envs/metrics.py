@@ -134,6 +134,7 @@ class SetComparison:
         return d
 
 
+@torch.no_grad()
 def compare_sets(
     learned: ValueFunction,
     truth: SetLike,
@@ -199,6 +200,7 @@ def compare_sets(
     return res
 
 
+@torch.no_grad()
 def brt_iou(a: SetLike, b: SetLike, n_samples: int = 200_000, seed: int = 0,
             tau: float | None = None, batch_size: int = 65536,
             device: torch.device | str | None = None) -> float:
@@ -213,6 +215,7 @@ def brt_iou(a: SetLike, b: SetLike, n_samples: int = 200_000, seed: int = 0,
     return inter / union if union else 1.0
 
 
+@torch.no_grad()
 def brt_volume_fraction(s: SetLike, system: ControlAffineSystem | None = None,
                         n_samples: int = 200_000, seed: int = 0, tau: float | None = None,
                         level: float = 0.0, batch_size: int = 65536,
@@ -226,6 +229,7 @@ def brt_volume_fraction(s: SetLike, system: ControlAffineSystem | None = None,
     return hits / int(n_samples)
 
 
+@torch.no_grad()
 def set_volumes(learned: ValueFunction, truth: SetLike | None = None, delta: float | None = None,
                 n_samples: int = 200_000, seed: int = 0, tau: float | None = None,
                 batch_size: int = 65536, device: torch.device | str | None = None) -> dict:
@@ -253,6 +257,7 @@ def set_volumes(learned: ValueFunction, truth: SetLike | None = None, delta: flo
     return out
 
 
+@torch.no_grad()
 def value_error(a: ValueFunction, b: ValueFunction, n_samples: int = 100_000, seed: int = 0,
                 tau: float | None = None, batch_size: int = 65536,
                 device: torch.device | str | None = None) -> dict:
@@ -325,6 +330,7 @@ def policy_rollout(
     return (torch.stack(traj) if record else None), J
 
 
+@torch.no_grad()
 def sample_in_set(
     vf: ValueFunction, n: int, seed: int = 0, level: float = 0.0, tau: float | None = None,
     assured: bool = True, max_draws: int = 10_000_000, batch_size: int = 65536,
