@@ -43,13 +43,17 @@ TARGET_COLOR = "#2ca02c"
 
 
 def slice_grid(system, x_axis: int, y_axis: int, base_state: Sequence[float],
-               resolution: int = 201, dtype: torch.dtype = torch.float32):
-    """States on a ``resolution^2`` mesh over two axes of the domain, the others at
-    ``base_state``: returns ``(X [R, R], Y [R, R], states [R*R, n])`` (``X`` varies along columns)."""
+               resolution: int = 201, dtype: torch.dtype = torch.float32,
+               xlim: tuple[float, float] | None = None, ylim: tuple[float, float] | None = None):
+    """States on a ``resolution^2`` mesh over two axes (the domain's range, or ``xlim``/``ylim``),
+    the others at ``base_state``: returns ``(X [R, R], Y [R, R], states [R*R, n])`` (``X`` varies
+    along columns)."""
     if len(base_state) != system.state_dim:
         raise ValueError(f"base_state needs {system.state_dim} entries, got {len(base_state)}")
-    xs = np.linspace(system.domain_low[x_axis], system.domain_high[x_axis], resolution)
-    ys = np.linspace(system.domain_low[y_axis], system.domain_high[y_axis], resolution)
+    xlim = xlim or (system.domain_low[x_axis], system.domain_high[x_axis])
+    ylim = ylim or (system.domain_low[y_axis], system.domain_high[y_axis])
+    xs = np.linspace(xlim[0], xlim[1], resolution)
+    ys = np.linspace(ylim[0], ylim[1], resolution)
     X, Y = np.meshgrid(xs, ys, indexing="xy")
     states = np.tile(np.asarray(base_state, dtype=np.float64), (X.size, 1))
     states[:, x_axis], states[:, y_axis] = X.ravel(), Y.ravel()
@@ -96,6 +100,8 @@ def plot_brt_slices(
     title: str | None = None,
     trajectories: Sequence[np.ndarray | None] | None = None,
     decorate=None,
+    xlim: tuple[float, float] | None = None,
+    ylim: tuple[float, float] | None = None,
 ):
     """Slices of the learned BRT (filled), the recovered BRT (filled, or its border when it lies
     inside the learned one) and the ground-truth BRT boundary (black line), one panel per value of
@@ -112,6 +118,7 @@ def plot_brt_slices(
         tau: time-to-go of the slices (default: the horizon).
         trajectories: per panel, an optional ``[S, K, 2]`` array of (x, y) paths to draw.
         decorate: optional ``f(ax)`` called on each panel (e.g. to draw a goal region).
+        xlim, ylim: zoom to these ranges (default: the domain).
     """
     import matplotlib.pyplot as plt
 
@@ -127,7 +134,7 @@ def plot_brt_slices(
     for i, (ax, sv) in enumerate(zip(axes[0], slice_values)):
         base = list(base_state)
         base[slice_dim] = float(sv)
-        X, Y, states = slice_grid(system, x_axis, y_axis, base, resolution)
+        X, Y, states = slice_grid(system, x_axis, y_axis, base, resolution, xlim=xlim, ylim=ylim)
         handles = []
         if learned is not None:
             Vl = _values_on(learned, states, t, X.shape)
@@ -136,10 +143,11 @@ def plot_brt_slices(
                 if delta <= 0:  # recovered BRT inside the learned one: draw its border on top
                     handles.append(_boundary(ax, X, Y, Vl, delta, RECOVERED_COLOR, 2.0, "-",
                                              f"recovered BRT (delta={delta:.3g})"))
-                else:
+                else:  # recovered BRT around the learned one: fill it, learned on top, border
                     h = _fill_below(ax, X, Y, Vl, delta, RECOVERED_COLOR, 0.45,
                                     f"recovered BRT (delta={delta:.3g})")
                     _fill_below(ax, X, Y, Vl, 0.0, LEARNED_COLOR, 0.85, "learned BRT")
+                    _boundary(ax, X, Y, Vl, delta, RECOVERED_COLOR, 1.2, "-", "")
                     handles.append(h)
         if truth is not None:
             Vt = _values_on(truth, states, t, X.shape)
@@ -154,8 +162,8 @@ def plot_brt_slices(
             for j in range(tr.shape[1]):
                 ax.plot(tr[:, j, 0], tr[:, j, 1], color="crimson", lw=0.9)
                 ax.plot(tr[0, j, 0], tr[0, j, 1], "o", color="crimson", ms=3)
-        ax.set_xlim(system.domain_low[x_axis], system.domain_high[x_axis])
-        ax.set_ylim(system.domain_low[y_axis], system.domain_high[y_axis])
+        ax.set_xlim(*(xlim or (system.domain_low[x_axis], system.domain_high[x_axis])))
+        ax.set_ylim(*(ylim or (system.domain_low[y_axis], system.domain_high[y_axis])))
         ax.set_xlabel(names[x_axis])
         ax.set_ylabel(names[y_axis])
         lab = slice_label or names[slice_dim]
@@ -178,8 +186,10 @@ def plot_dubins3d_slices(
     system=None, learned: ValueFunction | None = None, delta: float | None = None,
     truth: ValueFunction | None = None, headings: Sequence[float] = (-math.pi / 2, 0.0, math.pi / 2),
     tau: float | None = None, resolution: int = 201, title: str | None = None,
+    extent: float | None = None,
 ):
-    """Dubins3D px-py slices at three headings: learned / recovered BRT and the true boundary."""
+    """Dubins3D px-py slices at three headings: learned / recovered BRT and the true boundary
+    (``extent``: show ``[-extent, extent]^2`` instead of the whole domain)."""
     system = system or (learned or truth).system
     if system.state_dim != 3:
         raise ValueError(f"plot_dubins3d_slices needs the 3-D Dubins car, got {system.name}")
@@ -187,9 +197,11 @@ def plot_dubins3d_slices(
     def target(ax):
         ax.add_patch(_circle((0.0, 0.0), system.radius))
 
+    lim = None if extent is None else (-float(extent), float(extent))
+
     return plot_brt_slices(system, 0, 1, 2, headings, learned=learned, delta=delta, truth=truth,
                            tau=tau, resolution=resolution, slice_label="theta", title=title,
-                           decorate=target)
+                           decorate=target, xlim=lim, ylim=lim)
 
 
 def _circle(center, r):

@@ -97,7 +97,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         kind = args.figure
         if kind == "dubins3d":
             fig = plotting.plot_dubins3d_slices(learned=learned, truth=truth, delta=delta,
-                                                resolution=args.resolution)
+                                                resolution=args.resolution, extent=args.extent,
+                                                title=args.title)
         elif learned is None:
             raise ValueError(f"hjr plot {kind} needs --learned")
         elif kind == "multivehicle":
@@ -147,6 +148,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--certificate", help="certificate JSON to read delta from")
     q.add_argument("--out", required=True, help="output PNG")
     q.add_argument("--resolution", type=int, default=201, help="points per slice axis")
+    q.add_argument("--extent", type=float, help="dubins3d: show [-E, E]^2 (zoom)")
+    q.add_argument("--title", help="figure title")
     q.add_argument("--n", type=int, default=2000, help="trajectories per set (histogram)")
     q.add_argument("--n-trajectories", type=int, default=5, help="rocket trajectories per slice")
     q.add_argument("--dt", type=float, default=0.01, help="rollout step")
