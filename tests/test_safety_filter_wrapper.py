@@ -153,3 +153,23 @@ def test_filter_from_a_verification_certificate_file(tmp_path):
     other = analytic_value_function(SingleIntegrator(dim=2, mode="avoid", radius=0.3))
     with pytest.raises(ValueError):
         delta_from_certificate(str(path), other)
+
+
+def test_filter_on_dubins3d_ground_truth_stops_every_collision():
+    """The pursuit agent drives into the obstacle on every seed; behind the filter driven by the
+    grid ground truth (level 0) it never does, and still reaches the goal."""
+    import gymnasium as gym
+
+    from hj_envs.ground_truth import load_ground_truth
+    from safety_filter.demo import pursuit_policy, run_episodes
+
+    fixture = __import__("pathlib").Path(__file__).parent / "fixtures" / "dubins3d-avoid-gt.npz"
+    vf = load_ground_truth(fixture)
+    env = gym.make("hj_envs/Dubins3DAvoid-v0")
+    policy = pursuit_policy(env)
+    raw = run_episodes(env, policy, 6).summary()
+    assert raw["failure_rate"] == 1.0
+    filtered_env = SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, 0.0, margin=0.02)
+    filtered = run_episodes(filtered_env, policy, 6).summary()
+    assert filtered["failure_rate"] == 0.0 and filtered["success_rate"] == 1.0
+    assert 0.0 < filtered["intervention_rate"] < 0.5
