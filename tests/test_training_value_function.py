@@ -12,6 +12,7 @@ import torch
 import hj_envs
 from hj_envs.value import ValueFunction
 from training import (
+    InputEncoding,
     NeuralValueFunction,
     Siren,
     import_reference,
@@ -175,3 +176,21 @@ def test_import_reference_reproduces_check_points(name, tmp_path):
     save_value_function(vf, tmp_path / "conv")
     back = load_value_function(tmp_path / "conv", system=vf.system)
     assert torch.equal(back.value(x, tau), vf.value(x, tau))
+
+
+@pytest.mark.parametrize("param", ["vanilla", "exact"])
+def test_target_feature_gradient(param):
+    system = hj_envs.make_system("rocket-landing")
+    enc = InputEncoding.for_system(system, target_feature=True)
+    assert enc.in_features == 1 + 5 + 2 + 1 and enc.target_scale > 0
+    net = Siren(enc.in_features, 24, 2, generator=torch.Generator().manual_seed(0)).double()
+    vf = NeuralValueFunction(system, net, param, enc)
+    x = system.sample_domain(32, torch.Generator().manual_seed(2), dtype=torch.float64)
+    tau = torch.rand(32, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    with torch.no_grad():
+        _, g = vf.value_and_gradient(x, tau)
+    _, g2 = ValueFunction.value_and_gradient(vf, x, tau)
+    assert (g - g2).abs().max() <= 1e-9 * (1 + g2.abs().max())
+    # the last feature is l(x) / scale
+    e = vf.features(x, tau)
+    assert torch.allclose(e[:, -1], system.target(x) / enc.target_scale)

@@ -39,11 +39,12 @@ class TrainConfig:
     output_scale: float = _f(1.0, "a: scale of the network output in the value")
     output_offset: float = _f(0.0, "b: offset of the value (vanilla only)")
     periodic_embedding: bool = _f(True, "feed periodic state dims as (sin, cos)")
-    target_smoothing: float = _f(0.0, "relative step h of a central-difference dl/dx in the PDE "
-                                      "loss (0: exact dl/dx); selects the viscosity solution "
-                                      "at kinks of l")
-    target_smoothing_final: float = _f(-1.0, "target_smoothing at the last step, linear in the "
-                                             "step (-1: constant)")
+    target_feature: bool = _f(False, "also feed l(x) (scaled) to the network")
+    kink_points: int = _f(0, "extra PDE points a step at the kinks of l (top discrepancy of "
+                              "dl/dx vs its central difference among 64x as many candidates); "
+                              "there the PDE takes dV/dx by central differences (0: off)")
+    kink_smoothing: float = _f(0.02, "relative step h of those central differences")
+    kink_weight: float = _f(1.0, "weight of the kink-point PDE loss")
     points: int = _f(65000, "collocation points (x, tau) per step")
     boundary_points: int = _f(10000, "extra points at tau = 0 for the boundary loss "
                                      "(vanilla/residual)")
@@ -89,9 +90,9 @@ class TrainConfig:
         need(math.isfinite(self.output_scale) and self.output_scale != 0, "output_scale must be "
              "finite and non-zero")
         need(0 < self.balance_alpha <= 1, "balance_alpha must be in (0, 1]")
-        need(0 <= self.target_smoothing < 1, "target_smoothing must be in [0, 1)")
-        need(self.target_smoothing_final == -1.0 or 0 <= self.target_smoothing_final < 1,
-             "target_smoothing_final must be -1 or in [0, 1)")
+        need(0 < self.kink_smoothing < 1, "kink_smoothing must be in (0, 1)")
+        need(self.kink_points >= 0 and self.kink_weight >= 0,
+             "kink_points and kink_weight must be >= 0")
         need(self.grad_clip >= 0 and self.boundary_weight >= 0,
              "grad_clip and boundary_weight must be >= 0")
         need(self.parameterization == "vanilla" or self.output_offset == 0.0,
@@ -102,13 +103,6 @@ class TrainConfig:
     @property
     def effective_pretrain_steps(self) -> int:
         return 0 if self.parameterization == "exact" else self.pretrain_steps
-
-    def target_smoothing_at(self, step: int) -> float:
-        """The PDE loss's ``dl/dx`` smoothing step at global step ``step`` (linear schedule)."""
-        if self.target_smoothing_final < 0:
-            return self.target_smoothing
-        frac = min(1.0, max(0.0, (step - self.effective_pretrain_steps) / max(1, self.steps)))
-        return self.target_smoothing + frac * (self.target_smoothing_final - self.target_smoothing)
 
     @property
     def total_steps(self) -> int:

@@ -67,7 +67,8 @@ class TrainResult:
 
 def build_value_function(system: ControlAffineSystem, config: TrainConfig) -> NeuralValueFunction:
     """The untrained, seeded model that :func:`train` starts from."""
-    enc = InputEncoding.for_system(system, periodic_embedding=config.periodic_embedding)
+    enc = InputEncoding.for_system(system, periodic_embedding=config.periodic_embedding,
+                                   target_feature=config.target_feature)
     gen = torch.Generator().manual_seed(int(config.seed))
     net = Siren(enc.in_features, config.width, config.depth, 1, config.omega_0, config.omega_0,
                 generator=gen)
@@ -227,8 +228,14 @@ def train(
                 terms: dict[str, torch.Tensor | None] = {"pde": None, "boundary": None}
                 if not batch.pretrain:
                     x, tau = batch.x.to(device), batch.tau.to(device)
-                    v, gx, gt = vf.value_gradient_dtau(x, tau, config.target_smoothing_at(step))
+                    v, gx, gt = vf.value_gradient_dtau(x, tau)
                     terms["pde"] = pde_loss(system, x, v, gx, gt, config.loss_norm)
+                    if batch.xk is not None:
+                        xk, tk = batch.xk.to(device), batch.tauk.to(device)
+                        vk, _, gtk = vf.value_gradient_dtau(xk, tk)
+                        gxk = vf.central_difference_gradient(xk, tk, config.kink_smoothing)
+                        terms["pde"] = terms["pde"] + config.kink_weight * pde_loss(
+                            system, xk, vk, gxk, gtk, config.loss_norm)
                 if batch.x0 is not None:
                     x0 = batch.x0.to(device)
                     v0 = vf.value(x0, torch.zeros(x0.shape[0], device=device, dtype=x0.dtype))

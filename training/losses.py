@@ -12,6 +12,16 @@ time ``t = -tau`` the tube satisfies ``min(dV/dt + H, l - V) = 0``; substituting
 ``||u|| <= 1``): outside the tube ``V = ||x|| - tau - R`` has ``dV/dtau = -1`` and
 ``H = -||dV/dx|| = -1``, so the first term is 0 and ``V - l = -tau <= 0``
 (``tests/test_training_losses.py`` asserts this numerically, and that ``+H`` does not vanish).
+
+Non-uniqueness at kinks. The VI holds almost everywhere for functions other than the (viscosity)
+value too. On the single integrator, ``V = ||x|| - tau - R`` (no clamp at ``-R``) has
+``dV/dtau - H = 0`` and ``V - l = -tau <= 0`` at every ``x != 0``: a zero residual everywhere but
+at the cone's apex, where it violates the viscosity condition (the subgradient ``p = 0`` gives
+``dV/dtau - H(x, 0) = -1``). With the ``exact`` form this wrong function is ``N = const``, the
+easiest thing a network can output, and training finds it. The loop therefore can add
+``kink_points`` collocation points near the kinks of ``l`` (``training.sampling.kink_states``) at
+which ``dV/dx`` is taken by central differences (about the minimal-norm subgradient at an apex),
+so the residual there sees the viscosity condition.
 """
 
 from __future__ import annotations

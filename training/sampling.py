@@ -19,7 +19,7 @@ import torch
 from hj_envs.system import ControlAffineSystem
 from training.config import TrainConfig
 
-__all__ = ["Batch", "Sampler", "tau_max_at"]
+__all__ = ["Batch", "Sampler", "kink_states", "tau_max_at"]
 
 
 @dataclass
@@ -32,6 +32,8 @@ class Batch:
     x0: torch.Tensor | None
     pretrain: bool
     tau_max: float
+    xk: torch.Tensor | None = None
+    tauk: torch.Tensor | None = None
 
 
 def tau_max_at(config: TrainConfig, horizon: float, step: int) -> float:
@@ -61,4 +63,31 @@ class Sampler:
         tau = torch.rand(cfg.points, generator=g) * tmax
         x0 = sysm.sample_domain(cfg.boundary_points, g) if cfg.parameterization != "exact" \
             else None
-        return Batch(x, tau, x0, False, tmax)
+        xk = tauk = None
+        if cfg.kink_points:
+            xk = kink_states(sysm, cfg.kink_points, cfg.kink_smoothing, g)
+            tauk = torch.rand(cfg.kink_points, generator=g) * tmax
+        return Batch(x, tau, x0, False, tmax, xk, tauk)
+
+
+def kink_states(system: ControlAffineSystem, k: int, h: float, generator: torch.Generator,
+                oversample: int = 64) -> torch.Tensor:
+    """``k`` states nearest the kinks of ``l``: ``[k, n]``.
+
+    Among ``oversample * k`` uniform candidates, the ``k`` with the largest
+    ``||dl/dx - D_h l||`` (autograd gradient vs central difference of relative step ``h``), i.e.
+    where ``l`` is not differentiable within the stencil (e.g. the apex of ``||p|| - R``).
+    """
+    cand = system.sample_domain(oversample * k, generator)
+    with torch.enable_grad():
+        xg = cand.clone().requires_grad_(True)
+        (gl,) = torch.autograd.grad(system.target(xg).sum(), xg)
+    cols = []
+    for i in range(system.state_dim):
+        step = h * (system.domain_high[i] - system.domain_low[i]) / 2
+        e = torch.zeros_like(cand)
+        e[:, i] = step
+        cols.append((system.target(cand + e) - system.target(cand - e)) / (2 * step))
+    score = (gl - torch.stack(cols, dim=-1)).norm(dim=-1)
+    score = torch.nan_to_num(score, nan=0.0)
+    return cand[torch.topk(score, k).indices]

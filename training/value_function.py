@@ -6,7 +6,8 @@ network features ``e: [B, d_in]``, time first:
 * ``e_0 = (tau - time_mean) / time_scale``;
 * an ``affine`` state dimension ``i`` gives ``(x_i - mean_i) / scale_i`` (after wrapping into the
   system's domain when ``wrap`` is set);
-* a ``periodic`` dimension of period ``P`` gives the pair ``(sin(2 pi x_i / P), cos(2 pi x_i / P))``.
+* a ``periodic`` dimension of period ``P`` gives the pair ``(sin(2 pi x_i / P), cos(2 pi x_i / P))``;
+* optionally a last feature ``l(x) / target_scale`` (the target function itself).
 
 Our models use ``mean = centre`` and ``scale = half-width`` of the domain (so features lie in
 ``[-1, 1]``), ``tau`` mapped from ``[0, T]`` to ``[-1, 1]`` and ``(sin, cos)`` for periodic dims.
@@ -58,6 +59,8 @@ class InputEncoding:
         means, scales: per dimension (used by ``affine`` dims).
         periods: per dimension (used by ``periodic`` dims).
         wrap: per dimension, wrap into the system's domain before an affine map.
+        target_scale: if > 0, a last feature ``l(x) / target_scale`` (the target function as an
+            input: lets the network follow the kinks of ``l``, e.g. cancel the apex of a cone).
     """
 
     time_mean: float
@@ -67,6 +70,7 @@ class InputEncoding:
     scales: tuple[float, ...]
     periods: tuple[float, ...]
     wrap: tuple[bool, ...]
+    target_scale: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(self.kinds)
@@ -78,6 +82,8 @@ class InputEncoding:
             raise ValueError("InputEncoding: scales must be non-zero")
         if any(k == "periodic" and not p > 0 for k, p in zip(self.kinds, self.periods)):
             raise ValueError("InputEncoding: periodic dimensions need a period > 0")
+        if not (self.target_scale >= 0 and math.isfinite(self.target_scale)):
+            raise ValueError("InputEncoding: target_scale must be finite and >= 0")
 
     @property
     def state_dim(self) -> int:
@@ -85,12 +91,20 @@ class InputEncoding:
 
     @property
     def in_features(self) -> int:
-        return 1 + sum(2 if k == "periodic" else 1 for k in self.kinds)
+        return 1 + sum(2 if k == "periodic" else 1 for k in self.kinds) + (self.target_scale > 0)
 
     @classmethod
-    def for_system(cls, system: ControlAffineSystem, periodic_embedding: bool = True
-                   ) -> InputEncoding:
-        """Domain -> ``[-1, 1]``, ``tau in [0, T] -> [-1, 1]``, periodic dims as ``(sin, cos)``."""
+    def for_system(cls, system: ControlAffineSystem, periodic_embedding: bool = True,
+                   target_feature: bool = False) -> InputEncoding:
+        """Domain -> ``[-1, 1]``, ``tau in [0, T] -> [-1, 1]``, periodic dims as ``(sin, cos)``;
+        with ``target_feature``, ``l(x)`` scaled by its largest magnitude over 4096 fixed states."""
+        scale = 0.0
+        if target_feature:
+            xs = system.sample_domain(4096, torch.Generator().manual_seed(0), dtype=torch.float64)
+            scale = float(system.target(xs).abs().max())
+            if not (math.isfinite(scale) and scale > 0):
+                raise ValueError(f"{system.name}: cannot scale the target feature (max |l| = "
+                                 f"{scale})")
         lo, hi = system.domain_low, system.domain_high
         per = set(system.periodic_dims) if periodic_embedding else set()
         n = system.state_dim
@@ -101,19 +115,22 @@ class InputEncoding:
             scales=tuple((hi[i] - lo[i]) / 2 for i in range(n)),
             periods=tuple(hi[i] - lo[i] for i in range(n)),
             wrap=tuple(i in system.periodic_dims and i not in per for i in range(n)),
+            target_scale=scale,
         )
 
     def to_dict(self) -> dict:
         return {"time_mean": self.time_mean, "time_scale": self.time_scale,
                 "kinds": list(self.kinds), "means": list(self.means), "scales": list(self.scales),
-                "periods": list(self.periods), "wrap": list(self.wrap)}
+                "periods": list(self.periods), "wrap": list(self.wrap),
+                "target_scale": self.target_scale}
 
     @classmethod
     def from_dict(cls, d: dict) -> InputEncoding:
         try:
             return cls(float(d["time_mean"]), float(d["time_scale"]), tuple(d["kinds"]),
                        tuple(map(float, d["means"])), tuple(map(float, d["scales"])),
-                       tuple(map(float, d["periods"])), tuple(map(bool, d["wrap"])))
+                       tuple(map(float, d["periods"])), tuple(map(bool, d["wrap"])),
+                       float(d.get("target_scale", 0.0)))
         except (KeyError, TypeError) as e:
             raise ValueError(f"InputEncoding: malformed encoding metadata ({e})") from None
 
@@ -221,6 +238,8 @@ class NeuralValueFunction(ValueFunction):
             else:
                 cols.append(torch.sin(s * xi))
                 cols.append(torch.cos(s * xi))
+        if enc.target_scale > 0:
+            cols.append(self.system.target(x) / enc.target_scale)
         return torch.stack(cols, dim=-1)
 
     def _target_and_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -245,29 +264,12 @@ class NeuralValueFunction(ValueFunction):
         n = self.net(self.features(xd, t)).squeeze(-1)
         return self._output(n, xd, t).to(device=x.device, dtype=x.dtype)
 
-    def _smoothed_target_gradient(self, x: torch.Tensor, h: float) -> torch.Tensor:
-        """Central-difference ``dl/dx`` with step ``h * half-width`` per dimension: ``[B, n]``.
-
-        Equals ``dl/dx`` up to ``O(h^2)`` where ``l`` is smooth and shrinks towards the average
-        slope at a kink (e.g. 0 at the apex of the cone ``||x|| - R``).
-        """
-        cols = []
-        for i in range(x.shape[1]):
-            step = h * (self._hi[i] - self._lo[i]) / 2
-            e = torch.zeros_like(x)
-            e[:, i] = step
-            cols.append((self.system.target(x + e) - self.system.target(x - e)) / (2 * step))
-        return torch.stack(cols, dim=-1).detach()
-
     def value_gradient_dtau(
-        self, x: torch.Tensor, tau: float | torch.Tensor, target_smoothing: float = 0.0
+        self, x: torch.Tensor, tau: float | torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(V [B], dV/dx [B, n], dV/dtau [B])`` from one pass (module docstring for the math).
 
-        Differentiable w.r.t. the network parameters when autograd is on. ``target_smoothing``
-        ``h > 0`` (training only) replaces the ``dl/dx`` term of ``dV/dx`` by its central
-        difference of relative step ``h`` (:meth:`_smoothed_target_gradient`); see
-        :class:`training.config.TrainConfig` ``target_smoothing`` for why.
+        Differentiable w.r.t. the network parameters when autograd is on.
         """
         xd, t = self._inputs(x, tau)
         e = self.features(xd, t)
@@ -282,12 +284,14 @@ class NeuralValueFunction(ValueFunction):
                 cols.append(s * (ge[:, f] * torch.cos(s * xi) - ge[:, f + 1] * torch.sin(s * xi)))
         gn_x = torch.stack(cols, dim=-1)
         gn_t = ge[:, 0] / self.encoding.time_scale
+        need_l = self.parameterization != "vanilla" or self.encoding.target_scale > 0
+        if need_l:
+            lx, gl = self._target_and_gradient(xd)
+            if self.encoding.target_scale > 0:
+                gn_x = gn_x + (ge[:, -1] / self.encoding.target_scale).unsqueeze(-1) * gl
         if self.parameterization == "vanilla":
             v, gx, gt = a * nval + self.output_offset, a * gn_x, a * gn_t
         else:
-            lx, gl = self._target_and_gradient(xd)
-            if target_smoothing > 0:
-                gl = self._smoothed_target_gradient(xd, target_smoothing)
             if self.parameterization == "residual":
                 v, gx, gt = lx + a * nval, gl + a * gn_x, a * gn_t
             else:
@@ -297,6 +301,22 @@ class NeuralValueFunction(ValueFunction):
                 gt = a * nval + t * a * gn_t
         out = dict(device=x.device, dtype=x.dtype)
         return v.to(**out), gx.to(**out), gt.to(**out)
+
+    def central_difference_gradient(self, x: torch.Tensor, tau: torch.Tensor, h: float
+                                    ) -> torch.Tensor:
+        """``dV/dx`` by central differences, step ``h * half-width`` per dimension: ``[B, n]``.
+
+        Equals the gradient up to ``O(h^2)`` where ``V`` is smooth; at the apex of a kink it gives
+        the average slope (0 at the tip of a cone), i.e. approximately the minimal-norm element of
+        the subdifferential, which is what the viscosity condition tests there.
+        """
+        cols = []
+        for i in range(x.shape[1]):
+            step = h * (self._hi[i] - self._lo[i]) / 2
+            e = torch.zeros_like(x)
+            e[:, i] = step
+            cols.append((self.value(x + e, tau) - self.value(x - e, tau)) / (2 * step))
+        return torch.stack(cols, dim=-1)
 
     def value_and_gradient(
         self, x: torch.Tensor, tau: float | torch.Tensor
