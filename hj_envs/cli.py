@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "training.cli",
     "safety_filter.cli",
     "safety_filter.demo",
+    "safety_filter.rl",
 )
 
 
