@@ -15,12 +15,15 @@ on the 9-D multi-vehicle collision system it measures, in one process and with t
   measured rollout time of the uniform batch times ``N / B`` times the iteration count (4, as in the
   paper), unless ``--full`` runs one for real.
 
-Both implementations must give the same failure flags (checked). Rates are reported as *evaluated*
+Timings are the best of ``--repeats`` runs by process CPU time (``--clock cpu``, exact for one thread
+and robust when other processes share the cores) or by wall clock; the matmul rate is re-measured
+after each system and the best observed rate is the reference. Both implementations must give
+the same failure flags (checked). Rates are reported as *evaluated*
 state-steps per second and as *effective* state-steps per second (``B * K`` over wall time, the
 work a full rollout represents).
 
-    python benchmarks/verify_throughput.py                 # about 2-4 minutes on one core
-    python benchmarks/verify_throughput.py --states 8192 --threads 2 --json out.json
+    python benchmarks/verify_throughput.py                 # about 6 minutes on one core
+    python benchmarks/verify_throughput.py --states 4096 --threads 2 --clock wall --json out.json
 """
 
 from __future__ import annotations
@@ -34,18 +37,30 @@ import time
 import torch
 
 
-def matmul_rate(threads: int, b: int = 8192, h: int = 512, repeats: int = 10) -> float:
-    """Best float32 GEMM rate ``[b, h] @ [h, h]`` in FLOP/s."""
+def _timed(fn, repeats: int):
+    """Run ``fn`` ``repeats`` times; return its last result and the best wall and CPU seconds.
+
+    On a shared machine the minimum over repeats, and the process CPU time (exact for one
+    thread), filter out the time the process spent descheduled.
+    """
+    wall, cpu, out = float("inf"), float("inf"), None
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall = min(wall, time.perf_counter() - w0)
+        cpu = min(cpu, time.process_time() - c0)
+    return out, wall, cpu
+
+
+def matmul_rate(threads: int, b: int = 8192, h: int = 512, repeats: int = 10) -> dict:
+    """Best float32 GEMM rate ``[b, h] @ [h, h]`` in FLOP/s (by wall and by CPU time)."""
     a = torch.randn(b, h)
     w = torch.randn(h, h)
     out = torch.empty(b, h)
     torch.mm(a, w, out=out)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        torch.mm(a, w, out=out)
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * b * h * h / best
+    _, wall, cpu = _timed(lambda: torch.mm(a, w, out=out), repeats)
+    flops = 2.0 * b * h * h
+    return {"wall": flops / wall, "cpu": flops / (cpu * threads)}
 
 
 def network_flops(vf) -> int:
@@ -83,7 +98,8 @@ def baseline_rollout(vf, x0: torch.Tensor, dt: float):
     return J <= 0 if system.mode == "avoid" else J > 0
 
 
-def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool) -> dict:
+def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool,
+                 repeats: int, clock: str) -> dict:
     from hj_envs.systems import make_system
     from safety_filter.rollout import RolloutConfig, rollout
     from training import random_value_function
@@ -94,24 +110,19 @@ def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool) -
     cfg = RolloutConfig(dt=dt, integrator="euler", batch_size=max(states, 1))
     K = cfg.steps(system.horizon)
     flops = network_flops(vf)
-    # pure network pass (one step's work on the full batch)
+    pick = (lambda w, c: c * torch.get_num_threads()) if clock == "cpu" else (lambda w, c: w)
     xb = x0[: min(states, 8192)]
     with torch.no_grad():
         vf.value_and_gradient(xb, 0.5)
-        t0 = time.perf_counter()
-        reps = 5
-        for _ in range(reps):
-            vf.value_and_gradient(xb, 0.5)
-        t_pass = (time.perf_counter() - t0) / reps
-    t0 = time.perf_counter()
-    fast = rollout(vf, x0, cfg)
-    t_fast = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    full = rollout(vf, x0, cfg, full=True)
-    t_full = time.perf_counter() - t0
+        _, w, c = _timed(lambda: vf.value_and_gradient(xb, 0.5), 5)
+    t_pass = pick(w, c)
+    fast, w, c = _timed(lambda: rollout(vf, x0, cfg), repeats)
+    t_fast = pick(w, c)
+    full, w, c = _timed(lambda: rollout(vf, x0, cfg, full=True), repeats)
+    t_full = pick(w, c)
     out = {
         "system": name, "state_dim": system.state_dim, "states": states, "dt": dt, "steps": K,
-        "flops_per_state_step": flops,
+        "clock": clock, "repeats": repeats, "flops_per_state_step": flops,
         "network_pass_state_steps_per_s": xb.shape[0] / t_pass,
         "network_pass_flop_rate": xb.shape[0] * flops / t_pass,
         "fast_seconds": t_fast, "fast_evaluated_state_steps": fast.state_steps,
@@ -125,9 +136,8 @@ def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool) -
         "shortcut_flags_equal_full": bool(torch.equal(fast.failed, full.failed)),
     }
     if baseline:
-        t0 = time.perf_counter()
-        base = baseline_rollout(vf, x0, dt)
-        t_base = time.perf_counter() - t0
+        base, w, c = _timed(lambda: baseline_rollout(vf, x0, dt), repeats)
+        t_base = pick(w, c)
         out.update({
             "baseline_seconds": t_base, "baseline_per_s": states * K / t_base,
             "baseline_flags_equal": bool(torch.equal(base, fast.failed)),
@@ -144,7 +154,11 @@ def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool) -
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--states", type=int, default=4096, help="initial states per system")
+    ap.add_argument("--states", type=int, default=1024, help="initial states per system")
+    ap.add_argument("--repeats", type=int, default=2, help="timing repeats (best is kept)")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="time by process CPU time (robust on a shared machine; exact for one "
+                         "thread) or by wall clock")
     ap.add_argument("--dt", type=float, default=0.0025, help="Euler step (paper: 0.0025)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--seed", type=int, default=0)
@@ -158,16 +172,17 @@ def main(argv=None) -> int:
     report = {"threads": args.threads, "torch": torch.__version__,
               "machine": platform.processor() or platform.machine(),
               "load_average_start": os.getloadavg()}
-    rate = matmul_rate(args.threads)
-    report["matmul_flop_rate"] = rate
-    print(f"float32 matmul rate ({args.threads} thread(s)): {rate / 1e9:.1f} GFLOP/s")
+    rates = [matmul_rate(args.threads)[args.clock]]
+    report["matmul_flop_rate_first"] = rates[0]
+    print(f"float32 matmul rate ({args.threads} thread(s), {args.clock} clock): "
+          f"{rates[0] / 1e9:.1f} GFLOP/s")
     report["systems"] = []
-    rates = [rate]
     for name in args.systems:
-        r = bench_system(name, args.states, args.dt, args.seed, not args.no_baseline)
-        rates.append(matmul_rate(args.threads))  # re-measured: the machine may be shared
-        rate = sorted(rates)[len(rates) // 2]
-        r["matmul_flop_rate_median_so_far"] = rate
+        r = bench_system(name, args.states, args.dt, args.seed, not args.no_baseline,
+                         args.repeats, args.clock)
+        rates.append(matmul_rate(args.threads)[args.clock])  # re-measured: a shared machine
+        rate = max(rates)  # the best observed: the machine's rate, not a contended one
+        r["matmul_flop_rate"] = rate
         for key in ("network_pass", "fast", "full"):
             r[f"{key}_fraction_of_matmul"] = r[f"{key}_flop_rate"] / rate
         report["systems"].append(r)
@@ -202,6 +217,7 @@ def main(argv=None) -> int:
                                        "status": res.status}
         print(f"\nfull verification: {report['full_verification']}")
     report["matmul_flop_rates"] = rates
+    report["matmul_flop_rate"] = max(rates)
     report["load_average_end"] = os.getloadavg()
     if args.json:
         with open(args.json, "w") as fh:

@@ -275,7 +275,7 @@ class VerificationResult:
         confidence_bound: ``M * P[Bin(N, eps) <= k]``, the bound on the run's error probability.
         fallback: when not converged, the guarantee that the last *tested* level does carry: its
             failure fraction is at most the one-sided Clopper-Pearson bound at confidence ``1 - beta``.
-        dt_check: halving-dt comparison on a subsample of the final level set.
+        dt_check: halving-dt comparison on a subsample (of the domain by default).
     """
 
     delta: float
@@ -326,16 +326,23 @@ class VerificationResult:
         if self.certified:
             kk = ("no failure" if self.robust_k == 0 else
                   f"{self.final_failures} failures (at most k={self.robust_k} allowed)")
+            dt_note = ""
+            if self.dt_check and not self.dt_check["passed"]:
+                d = self.dt_check
+                dt_note = (f" WARNING: the dt check failed ({d['changed']} of {d['states']} "
+                           f"failure flags changed at dt/2, tolerance {d['tolerance']:g}): the "
+                           "statement is about the discretised rollouts and may not carry over to "
+                           "the continuous-time system.")
             return (
                 f"With probability at least 1 - {self.beta:g} over the verification samples, at "
                 f"most a fraction {self.epsilon:g} (by volume) of the recovered "
                 f"{'safe' if self.mode == 'avoid' else 'reach'} set {rec} {bad} under the "
-                f"value-induced policy ({rollout_s}); the states of the true "
-                f"{'backward reachable tube' if self.mode == 'avoid' else 'complement of the reach set'}"
-                f" inside it are among those. Basis: the final iteration drew "
+                f"value-induced policy ({rollout_s}); the states inside it that truly lie "
+                f"{'in the backward reachable tube' if self.mode == 'avoid' else 'outside the reach set'}"
+                f" are among those. Basis: the final iteration drew "
                 f"N={self.n_samples} i.i.d. states of that set and saw {kk}; binomial tail with a "
                 f"union bound over M={self.max_iterations} iterations gives error probability <= "
-                f"{self.confidence_bound:.3g} <= beta.")
+                f"{self.confidence_bound:.3g} <= beta.{dt_note}")
         if self.status == "empty":
             return ("NO GUARANTEE at the requested level: the level set to be tested is "
                     "numerically empty, so the recovered set is (treated as) empty.")
@@ -426,6 +433,7 @@ def verify(
     executor: str | Executor | None = "local",
     dt_check_samples: int = 2000,
     dt_tolerance: float = 0.01,
+    dt_check_on: str = "domain",
     system=None,
     region: Callable[[torch.Tensor], torch.Tensor] | None = None,
     device: torch.device | str = "cpu",
@@ -449,7 +457,11 @@ def verify(
         shard_size: states per shard (part of the result's identity: same seed and shard size,
             same delta_hat on any executor).
         executor: ``"local"``, ``"ray"`` or a callable ``(vf, tasks, config, region, progress, desc)``.
-        dt_check_samples: states of the final level set re-run at ``dt / 2`` (0 to skip).
+        dt_check_samples: states re-run at ``dt / 2`` (0 to skip); the fraction whose failure
+            flag changes must stay within ``dt_tolerance`` (else a warning, and the certificate
+            and the guarantee say so).
+        dt_check_on: ``"domain"`` (uniform on ``X``, where the failure boundary lies: the
+            sensitive test) or ``"recovered"`` (uniform on the final level set).
         system: if given, must be the same system as ``vf.system`` (else ``ValueError``).
         region: optional restriction of the domain ``X`` (``[B, n] -> [B]`` bool), e.g. a bin.
         device, dtype: where and in which precision samples and rollouts run.
@@ -470,6 +482,8 @@ def verify(
     M = int(max_iterations)
     if not (0 < float(min_acceptance) <= 1):
         raise ValueError(f"min_acceptance must be in (0, 1], got {min_acceptance}")
+    if dt_check_on not in ("domain", "recovered"):
+        raise ValueError(f"dt_check_on must be 'domain' or 'recovered', got {dt_check_on!r}")
     if int(shard_size) < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
     config = rollout_config or RolloutConfig()
@@ -544,11 +558,15 @@ def verify(
     if dt_check_samples and status != "empty":
         gen = torch.Generator(device=device)
         gen.manual_seed(derive_seed(seed, 1_000_000))
-        test_level = level if status != "not_converged" else last_tested[0]
+        if dt_check_on == "domain":
+            test_level = -math.inf if mode == "avoid" else math.inf
+        else:
+            test_level = level if status != "not_converged" else last_tested[0]
         try:
             xs, _, _, _ = sample_level_set(vf, int(dt_check_samples), test_level, gen, dtype,
                                            device, region, min_acceptance=min_acceptance)
             dt_info = check_dt(vf, xs, config, dt_tolerance)
+            dt_info["sampled_from"] = dt_check_on
         except EmptyLevelSetError:
             dt_info = None
         if dt_info is not None and not dt_info["passed"]:

@@ -215,3 +215,16 @@ def test_bad_inputs_give_clear_errors():
         verify(vf, EPS, BETA, max_iterations=0, **FAST)
     with pytest.raises(ValueError, match="divide"):
         verify(vf, EPS, BETA, **dict(FAST, rollout_config=RolloutConfig(dt=0.3)))
+
+
+def test_failed_dt_check_is_recorded_and_flagged():
+    from hj_envs.ground_truth import load_ground_truth
+
+    gt = load_ground_truth(FIX / "dubins3d-avoid-gt.npz")
+    with pytest.warns(UserWarning, match="dt check failed"):
+        res = verify(gt, EPS, BETA, seed=0, rollout_config=RolloutConfig(dt=1.0),
+                     progress=False, shard_size=400, dt_check_samples=2000, dt_tolerance=0.0)
+    d = res.dt_check
+    assert d["dt"] == 1.0 and d["half_dt"] == 0.5 and d["changed"] > 0 and not d["passed"]
+    assert "WARNING: the dt check failed" in res.guarantee
+    assert res.to_dict()["dt_check"]["passed"] is False
