@@ -130,11 +130,13 @@ _PAPER = dict(width=512, depth=3, points=65000, lr=2e-5, steps=100000, curriculu
 #: ``(system registry name, preset) -> field overrides``; "*" applies to every system
 PRESETS: dict[tuple[str, str], dict] = {
     ("*", "paper"): _PAPER,
-    # Single integrator, 2-D: 3 x 64 SIREN, 4k points; ~3 min on one core here (issue 3, item 1).
+    # Single integrator, 2-D: 2 x 64 SIREN, 4k points + 500 kink points (without them the exact
+    # form learns the unclamped ||x|| - tau - R; see training.losses); ~4.7 min on one busy core
+    # here, mean |V - V_true| 0.0066, max 0.039 (issue 3, item 1).
     ("single-integrator", "cpu"): dict(
         width=64, depth=2, omega_0=10.0, points=4000, boundary_points=1000, lr=2e-3,
         lr_final_factor=0.05, pretrain_steps=200, steps=3000, curriculum_steps=1500,
-        checkpoint_every=250, output_scale=1.0),
+        checkpoint_every=250, kink_points=500, kink_smoothing=0.1, kink_weight=5.0),
     # Dubins3D: 3 x 96 SIREN, 8k points; ~15 min on one core here (issue 3, item 2: <= 30 min).
     ("dubins3d-avoid", "cpu"): dict(
         width=96, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,

@@ -1,0 +1,37 @@
+"""Shipped pretrained models load, verify their hashes and score well against the grid truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import hj_envs
+import training
+from training.pretrained import pretrained_names
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+def test_unknown_name():
+    with pytest.raises(ValueError, match="unknown pretrained model 'nope'"):
+        training.load_pretrained("nope")
+
+
+@pytest.mark.parametrize("name", pretrained_names())
+def test_pretrained_loads_and_matches_ground_truth(name):
+    vf = training.load_pretrained(name)
+    assert vf.system.same_as(hj_envs.make_system(name))
+    fixture = FIXTURES / f"{name}-gt.npz"
+    if not fixture.exists():
+        pytest.skip(f"no ground-truth fixture for {name}")
+    from hj_envs.ground_truth import load_ground_truth
+    from hj_envs.metrics import compare_sets
+
+    gt = load_ground_truth(fixture)
+    with torch.no_grad():
+        res = compare_sets(vf, gt, n_samples=50_000, seed=1)
+    # the fixture is a coarse grid; the shipped models score >= 0.98 against a 101^3 grid
+    assert res.iou >= 0.93
+    assert res.false_safe <= 0.01
