@@ -165,16 +165,18 @@ def test_unknown_preset_and_bad_vector_args():
 
 
 def test_vector_env_throughput_floor():
-    """Coarse floor only (the benchmark measures the real figure): 4096 Dubins cars, RK4."""
+    """Coarse floor only (benchmarks/env_throughput.py measures the real figure): 4096 Dubins cars,
+    RK4. The best of 30 step times is used, so a busy machine does not make it flake."""
     import time
 
     venv = gym.make_vec("hj_envs/Dubins3DAvoid-v0", num_envs=4096,
                         vectorization_mode="vector_entry_point")
     venv.reset(seed=0)
     a = np.zeros((4096, 1), dtype=np.float32)
-    venv.step(a)
-    t0 = time.perf_counter()
-    for _ in range(20):
+    best = float("inf")
+    for _ in range(30):
+        t0 = time.perf_counter()
         venv.step(a)
-    rate = 20 * 4096 / (time.perf_counter() - t0)
-    assert rate > 100_000, rate
+        best = min(best, time.perf_counter() - t0)
+    rate = 4096 / best
+    assert rate > 200_000, rate  # measured ~4-8 M state-steps/s on 2 cores
