@@ -219,6 +219,7 @@ def plot_multivehicle_slices(
     thetas: Sequence[float] = (-math.pi / 2, 0.0, math.pi / 2),
     base_state: Sequence[float] = MULTIVEHICLE_BASE, tau: float | None = None,
     resolution: int = 161, title: str | None = None,
+    xlim: tuple[float, float] | None = None, ylim: tuple[float, float] | None = None,
 ):
     """9-D slices: car 1's (x1, y1) at three headings theta1, cars 2 and 3 fixed at
     ``base_state`` (drawn as dotted collision circles)."""
@@ -231,7 +232,8 @@ def plot_multivehicle_slices(
 
     return plot_brt_slices(system, 0, 1, 6, thetas, base_state=base_state, learned=learned,
                            delta=delta, truth=truth, tau=tau, resolution=resolution,
-                           slice_label="theta1", title=title, decorate=cars)
+                           slice_label="theta1", title=title, decorate=cars, xlim=xlim,
+                           ylim=ylim)
 
 
 def min_distances(vf: ValueFunction, x0: torch.Tensor, dt: float = 0.01, method: str = "rk4"):
@@ -292,10 +294,12 @@ def plot_rocket_slices(
     n_trajectories: int = 5, seed: int = 0, dt: float = 0.01,
     trajectories: Sequence[np.ndarray | None] | None = None, tau: float | None = None,
     resolution: int = 161, title: str | None = None,
+    xlim: tuple[float, float] | None = None, ylim: tuple[float, float] | None = None,
 ):
     """Rocket landing px-py slices at three vertical speeds, the landing zone green, and
     trajectories of the value-induced policy from states of the recovered reach set in each slice
-    (``n_trajectories`` per panel, seeded), or precomputed ``trajectories`` ([S, K, 2] each)."""
+    (``n_trajectories`` per panel, seeded; starts outside the zone preferred; each path drawn up to
+    its landing), or precomputed ``trajectories`` ([S, K, 2] each)."""
     from matplotlib.patches import Rectangle
 
     system = learned.system
@@ -305,17 +309,20 @@ def plot_rocket_slices(
         for i, vy in enumerate(vys):
             base = list(base_state)
             base[4] = float(vy)
-            _, _, states = slice_grid(system, 0, 1, base, 81)
+            _, _, states = slice_grid(system, 0, 1, base, 81, xlim=xlim, ylim=ylim)
             with torch.no_grad():
                 v = learned.value(states, system.horizon)
             inside = states[v < level]
+            outside_goal = inside[system.target(inside) > 0]
+            if outside_goal.shape[0] > 0:  # prefer starts that still have to fly to the zone
+                inside = outside_goal
             if inside.shape[0] == 0:
                 trajectories.append(None)
                 continue
             g = torch.Generator().manual_seed(seed + i)
             pick = inside[torch.randperm(inside.shape[0], generator=g)[:n_trajectories]]
             traj, _ = policy_rollout(learned, pick, dt=dt)
-            trajectories.append(traj[:, :, :2].numpy())
+            trajectories.append(_until_target(system, traj)[:, :, :2].numpy())
 
     def zone(ax):
         w, h = system.zone_half_width, system.zone_height
@@ -325,7 +332,18 @@ def plot_rocket_slices(
     return plot_brt_slices(system, 0, 1, 4, vys, base_state=base_state, learned=learned,
                            delta=delta, truth=truth, tau=tau, resolution=resolution,
                            slice_label="vy", title=title, trajectories=trajectories,
-                           decorate=zone)
+                           decorate=zone, xlim=xlim, ylim=ylim)
+
+
+def _until_target(system, traj: torch.Tensor) -> torch.Tensor:
+    """``[S, K, n]`` trajectories with every state after the first entry into the target
+    (``l <= 0``) replaced by that entry state, so a drawn path ends where it lands."""
+    S, K, n = traj.shape
+    l = system.target(traj.reshape(S * K, n)).reshape(S, K)
+    hit = l <= 0
+    first = torch.where(hit.any(0), hit.float().argmax(0), torch.full((K,), S - 1))
+    idx = torch.minimum(torch.arange(S).unsqueeze(1), first.unsqueeze(0))  # [S, K]
+    return traj.gather(0, idx.unsqueeze(-1).expand(S, K, n))
 
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 130) -> Path:

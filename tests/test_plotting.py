@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from hj_envs.cli import main as hjr
 from hj_envs.ground_truth import load_ground_truth
@@ -98,3 +99,16 @@ def test_headings_are_configurable():
     truth = load_ground_truth(FIXTURES / "dubins3d-avoid-gt.npz")
     fig = plot_dubins3d_slices(truth=truth, headings=(math.pi,), resolution=21)
     assert [a.get_title() for a in fig.axes] == ["theta = pi"]
+
+
+def test_trajectories_are_cut_at_landing():
+    from hj_envs.plotting import _until_target
+
+    system = RocketLanding()
+    S = 5
+    traj = torch.zeros(S, 2, 6, dtype=torch.float64)
+    traj[:, :, 1] = torch.tensor([60.0, 40.0, 15.0, 40.0, 60.0]).unsqueeze(1)  # lands at step 2
+    traj[:, 1, 1] = 100.0  # never lands
+    cut = _until_target(system, traj)
+    assert cut[:, 0, 1].tolist() == [60.0, 40.0, 15.0, 15.0, 15.0]
+    assert torch.equal(cut[:, 1], traj[:, 1])

@@ -103,14 +103,18 @@ def _cmd_plot(args: argparse.Namespace) -> int:
             raise ValueError(f"hjr plot {kind} needs --learned")
         elif kind == "multivehicle":
             fig = plotting.plot_multivehicle_slices(learned, delta=delta, truth=truth,
-                                                    resolution=args.resolution)
+                                                    resolution=args.resolution,
+                                                    xlim=args.xlim, ylim=args.ylim,
+                                                    title=args.title)
         elif kind == "histogram":
             fig = plotting.plot_min_distance_histogram(learned, delta=delta, n=args.n,
-                                                       seed=args.seed, dt=args.dt)
+                                                       seed=args.seed, dt=args.dt,
+                                                       title=args.title)
         elif kind == "rocket":
             fig = plotting.plot_rocket_slices(learned, delta=delta, truth=truth,
                                               n_trajectories=args.n_trajectories, seed=args.seed,
-                                              dt=args.dt, resolution=args.resolution)
+                                              dt=args.dt, resolution=args.resolution,
+                                              xlim=args.xlim, ylim=args.ylim, title=args.title)
         else:  # argparse restricts choices
             raise ValueError(f"unknown figure {kind!r}")
     except (ValueError, TypeError, FileNotFoundError) as e:
@@ -150,6 +154,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--resolution", type=int, default=201, help="points per slice axis")
     q.add_argument("--extent", type=float, help="dubins3d: show [-E, E]^2 (zoom)")
     q.add_argument("--title", help="figure title")
+    q.add_argument("--xlim", type=float, nargs=2, metavar=("LO", "HI"),
+                   help="multivehicle/rocket: zoom the horizontal axis")
+    q.add_argument("--ylim", type=float, nargs=2, metavar=("LO", "HI"),
+                   help="multivehicle/rocket: zoom the vertical axis")
     q.add_argument("--n", type=int, default=2000, help="trajectories per set (histogram)")
     q.add_argument("--n-trajectories", type=int, default=5, help="rocket trajectories per slice")
     q.add_argument("--dt", type=float, default=0.01, help="rollout step")
