@@ -54,6 +54,34 @@ def throughput(width: int, depth: int, points: int, repeats: int, threads: int) 
             "step_seconds": best, "points_per_second": points / best}
 
 
+def gradient_speed(width: int, depth: int, states: int, repeats: int) -> dict:
+    """States/s of ``value_and_gradient`` under no_grad (analytic chain) vs autograd."""
+    from hj_envs.value import ValueFunction
+    from training import random_value_function
+
+    system = hj_envs.make_system("dubins3d-avoid")
+    vf = random_value_function(system, width=width, depth=depth, seed=0)
+    x = system.sample_domain(states, torch.Generator().manual_seed(0))
+
+    def best(fn) -> float:
+        ts = []
+        for _ in range(repeats + 1):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return min(ts[1:])
+
+    def fast():
+        with torch.no_grad():
+            vf.value_and_gradient(x, 0.5)
+
+    t_fast = best(fast)
+    t_auto = best(lambda: ValueFunction.value_and_gradient(vf, x, 0.5))
+    return {"width": width, "depth": depth, "states": states, "fast_seconds": t_fast,
+            "autograd_seconds": t_auto, "fast_states_per_second": states / t_fast,
+            "autograd_states_per_second": states / t_auto}
+
+
 def iou_curve(run: Path, grid: int, samples: int) -> list[dict]:
     snaps = sorted((run / "snapshots").glob("model-*.json"))
     if not snaps:
@@ -100,6 +128,8 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--skip-throughput", action="store_true")
+    p.add_argument("--gradient-states", type=int, default=0,
+                   help="also time value_and_gradient on this many states (e.g. 75683)")
     p.add_argument("--run", action="append", default=[],
                    help="run dir(s) with snapshots; LABEL=DIR to name the curve")
     p.add_argument("--train", action="store_true", help="train a Dubins3D cpu-preset run here")
@@ -115,6 +145,12 @@ def main() -> int:
             r = throughput(w, args.depth, args.points, args.repeats, args.threads)
             print(json.dumps(r))
             out["throughput"].append(r)
+    if args.gradient_states:
+        out["value_and_gradient"] = []
+        for w in [int(v) for v in args.widths.split(",")]:
+            r = gradient_speed(w, args.depth, args.gradient_states, args.repeats)
+            print(json.dumps(r))
+            out["value_and_gradient"].append(r)
     runs = list(args.run)
     if args.train:
         system = hj_envs.make_system("dubins3d-avoid")

@@ -23,6 +23,13 @@ def test_unknown_name():
 def test_pretrained_loads_and_matches_ground_truth(name):
     vf = training.load_pretrained(name)
     assert vf.system.same_as(hj_envs.make_system(name))
+    if name == "single-integrator":
+        from hj_envs.systems import analytic_value_function
+        from training.evaluate import analytic_error
+
+        err = analytic_error(vf, analytic_value_function(vf.system), n=10000, seed=3)
+        assert err["mean"] <= 0.01 and err["max"] <= 0.05, err
+        return
     fixture = FIXTURES / f"{name}-gt.npz"
     if not fixture.exists():
         pytest.skip(f"no ground-truth fixture for {name}")
