@@ -166,7 +166,21 @@ def test_unknown_preset_and_bad_vector_args():
 
 def test_vector_env_throughput_floor():
     """Coarse floor only (benchmarks/env_throughput.py measures the real figure): 4096 Dubins cars,
-    RK4. The best of 30 step times is used, so a busy machine does not make it flake."""
+    RK4. The best of 30 step times, on one intra-op thread (torch's thread pool stalls when the
+    other core is busy), so a busy machine does not make it flake."""
+
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rate = _best_vector_rate()
+    finally:
+        torch.set_num_threads(threads)
+    assert rate > 200_000, rate  # measured ~4-8 M state-steps/s on 2 cores
+
+
+def _best_vector_rate() -> float:
     import time
 
     venv = gym.make_vec("hj_envs/Dubins3DAvoid-v0", num_envs=4096,
@@ -178,5 +192,4 @@ def test_vector_env_throughput_floor():
         t0 = time.perf_counter()
         venv.step(a)
         best = min(best, time.perf_counter() - t0)
-    rate = 4096 / best
-    assert rate > 200_000, rate  # measured ~4-8 M state-steps/s on 2 cores
+    return 4096 / best
