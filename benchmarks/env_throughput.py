@@ -56,7 +56,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20000, help="single-env steps per timed run")
     ap.add_argument("--vector-steps", type=int, default=50, help="vector steps per timed run")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch intra-op threads (0: torch's default). On a busy machine use 1: "
+                         "the thread pool stalls when another process holds the other core")
     args = ap.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     ids = [env_id for _, _, env_id in ENV_PRESETS.values()]
     ref = statistics.median(single_env_rate("CartPole-v1", args.steps) for _ in range(args.repeats))
