@@ -151,3 +151,17 @@ def test_unregistered_system_loads_when_given(tmp_path):
     assert load_ground_truth(npz, system=MyIntegrator(dim=1)).sha256() == vf.sha256()
     with pytest.raises(ValueError, match="no registered system"):
         load_ground_truth(npz)
+
+
+@pytest.mark.parametrize("mode", ["avoid", "reach"])
+def test_vectorised_and_looped_evaluation_agree(mode):
+    vf = load_ground_truth(FIXTURES / f"dubins3d-{mode}-gt.npz")
+    g = torch.Generator().manual_seed(4)
+    x = 1.3 * vf.system.sample_domain(3000, generator=g, dtype=torch.float64)  # some outside
+    tau = 1.2 * torch.rand(3000, generator=g, dtype=torch.float64)
+    vf.vectorize_below = 10**9
+    v_vec, g_vec = vf.value_and_gradient(x, tau)
+    vf.vectorize_below = 0
+    v_loop, g_loop = vf.value_and_gradient(x, tau)
+    assert torch.allclose(v_vec, v_loop, atol=1e-12) and torch.allclose(g_vec, g_loop, atol=1e-10)
+    assert torch.equal(vf.value(x, tau), v_loop)

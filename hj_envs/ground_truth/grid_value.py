@@ -69,6 +69,9 @@ class GridValueFunction(ValueFunction):
         metadata: extra JSON-serialisable information (solver, accuracy, ...), kept in files.
     """
 
+    #: batches up to this size use the corner-vectorised evaluation, larger ones the corner loop
+    vectorize_below: int = 4096
+
     def __init__(
         self,
         system: ControlAffineSystem,
@@ -185,7 +188,23 @@ class GridValueFunction(ValueFunction):
         """``(V [B], dV/dx [B, n])`` (gradient: interpolated central differences)."""
         return self._evaluate(x, tau, gradient=True)
 
+    def _geometry(self, device: torch.device):
+        """Cached per device: corner bits ``[K, n]`` (``K = 2^n``), strides, sizes, periodic mask."""
+        key = ("geometry", str(device))
+        if key not in self._cache:
+            n = len(self.shape)
+            bits = torch.tensor(list(itertools.product((0, 1), repeat=n)), dtype=torch.long,
+                                device=device).reshape(2**n, n)
+            strides = torch.tensor(self._strides(), dtype=torch.long, device=device)
+            sizes = torch.tensor(self.shape, dtype=torch.long, device=device)
+            periodic = torch.tensor([j in self.periodic_dims for j in range(n)], device=device)
+            self._cache[key] = (bits, strides, sizes, periodic)
+        return self._cache[key]
+
     def _evaluate(self, x: torch.Tensor, tau, gradient: bool):
+        """Interpolate (see the module docstring). Batches up to ``vectorize_below`` states are
+        vectorised over the ``2^n`` cell corners (low per-call overhead, e.g. one filter step);
+        larger ones loop over the corners (less memory traffic per state)."""
         self._check_x(x)
         if not x.is_floating_point():
             raise TypeError(f"x must be a floating tensor, got {x.dtype}")
@@ -193,6 +212,38 @@ class GridValueFunction(ValueFunction):
         t = as_tau(tau, x).detach()
         flat, _ = self._tensors(x.device, x.dtype)
         dims, (k0, k1, wt) = self._locate(x, t)
+        if x.shape[0] > self.vectorize_below:
+            return self._evaluate_looped(x, flat, dims, k0, k1, wt, gradient)
+        bits, strides, sizes, periodic = self._geometry(x.device)
+        i0 = torch.stack([d[0] for d in dims], -1)                  # [B, n]
+        i1 = torch.stack([d[1] for d in dims], -1)
+        w1 = torch.stack([d[2] for d in dims], -1)
+        on = bits.unsqueeze(0).bool()                                # [1, K, n]
+        idx = torch.where(on, i1.unsqueeze(1), i0.unsqueeze(1))      # [B, K, n]
+        w = torch.where(on, w1.unsqueeze(1), 1 - w1.unsqueeze(1)).prod(-1)  # [B, K]
+        lin = (idx * strides).sum(-1)                                # [B, K]
+        slice_stride = int(np.prod(self.shape))
+        b0 = (k0 * slice_stride).unsqueeze(1)                        # [B, 1]
+        b1 = (k1 * slice_stride).unsqueeze(1)
+        wt0, wt1 = (1 - wt).unsqueeze(1), wt.unsqueeze(1)
+        v = (w * (wt0 * flat[b0 + lin] + wt1 * flat[b1 + lin])).sum(-1)
+        if not gradient:
+            return v, None
+        # central differences at every corner node, one-sided at non-periodic edges
+        ip = torch.where(periodic, torch.remainder(idx + 1, sizes), (idx + 1).clamp(max=sizes - 1))
+        im = torch.where(periodic, torch.remainder(idx - 1, sizes), (idx - 1).clamp(min=0))
+        h = torch.tensor(self.spacings, dtype=x.dtype, device=x.device)
+        steps = torch.where(periodic, torch.full_like(idx, 2), ip - im).to(x.dtype)  # [B, K, n]
+        lin_p = lin.unsqueeze(-1) + (ip - idx) * strides             # [B, K, n]
+        lin_m = lin.unsqueeze(-1) + (im - idx) * strides
+        b0, b1 = b0.unsqueeze(-1), b1.unsqueeze(-1)
+        diff = (wt0.unsqueeze(-1) * (flat[b0 + lin_p] - flat[b0 + lin_m])
+                + wt1.unsqueeze(-1) * (flat[b1 + lin_p] - flat[b1 + lin_m]))
+        g = (w.unsqueeze(-1) * diff / (steps * h)).sum(1)            # [B, n]
+        return v, g
+
+    def _evaluate_looped(self, x, flat, dims, k0, k1, wt, gradient: bool):
+        """One corner at a time: less memory per state, faster for large batches."""
         strides = self._strides()
         slice_stride = int(np.prod(self.shape))
         n = x.shape[1]
