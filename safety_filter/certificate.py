@@ -71,7 +71,12 @@ def result_to_dict(result) -> dict:
 
 def write_certificate(result, path: str | os.PathLike | None = None) -> str:
     """Serialise ``result``; write atomically to ``path`` if given. Returns the JSON text."""
-    text = json.dumps(result_to_dict(result), indent=1, sort_keys=False)
+    return write_json_atomic(path, result_to_dict(result))
+
+
+def write_json_atomic(path: str | os.PathLike | None, obj: dict) -> str:
+    """``json.dumps(obj)`` (non-finite floats as strings), written atomically when ``path``."""
+    text = json.dumps(_enc(obj), indent=1, sort_keys=False)
     if path is not None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -50,6 +50,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         config = RolloutConfig(dt=args.dt, integrator=args.integrator,
                                batch_size=args.batch_size)
         executor = "ray" if args.ray else "local"
+        if args.refined:
+            return _refined(args, vf, config, executor)
         result = verify(vf, args.epsilon, args.beta, args.seed, n_samples=args.n_samples,
                         exact_n=args.exact_n, robust_k=args.robust_k,
                         max_iterations=args.max_iterations, rollout_config=config,
@@ -71,6 +73,29 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     return 0 if result.certified else 1
+
+
+def _refined(args: argparse.Namespace, vf, config, executor) -> int:
+    from safety_filter.certificate import write_json_atomic  # noqa: PLC0415
+    from safety_filter.refined import refined_verify  # noqa: PLC0415
+
+    res = refined_verify(vf, args.epsilon, args.beta, args.seed, bins=args.refined,
+                         n_train=args.refined_train, rollout_config=config,
+                         n_samples=args.n_samples, exact_n=args.exact_n, robust_k=args.robust_k,
+                         max_iterations=args.max_iterations, shard_size=args.shard_size,
+                         executor=executor, dt_check_samples=args.dt_check_samples,
+                         device=args.device, progress=not args.quiet)
+    print("uniform correction:\n" + res.uniform.summary())
+    for b, (r, f) in enumerate(zip(res.bins, res.bin_fractions)):
+        print(f"bin {b}: {f:.3f} of the domain, delta_b = {r.delta:.6g} ({r.status}, "
+              f"{r.iterations} iterations)")
+    print(f"recovered volume: uniform {res.uniform_fraction:.4f}, refined "
+          f"{res.refined_fraction:.4f} of the domain ({res.volume_gain:+.1%})")
+    print(res.guarantee)
+    if args.out:
+        write_json_atomic(args.out, res.to_dict())
+        print(f"refined result written to {args.out}")
+    return 0 if res.uniform.certified else 1
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -96,6 +121,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="validate on N fresh samples of the recovered set (e.g. 1000000)")
     p.add_argument("--journal", default=None, metavar="PATH",
                    help="JSONL record of finished shards; rerunning resumes from it")
+    p.add_argument("--refined", type=int, default=0, metavar="BINS",
+                   help="refined (binned) correction with BINS bins instead of the uniform one")
+    p.add_argument("--refined-train", type=int, default=20000, metavar="N",
+                   help="rollouts that train the refined correction's predictor")
     p.add_argument("--ray", action="store_true", help="run shards on Ray (extra 'distributed')")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")

@@ -80,3 +80,15 @@ def test_journal_resumes_to_the_same_result(tmp_path):
         [h["failures"] for h in a.history]
     with pytest.raises(ValueError, match="another run"):
         verify(vf, 0.02, 1e-3, seed=4, journal=j, **kw)
+
+
+def test_cli_refined_correction(tmp_path, capsys):
+    out = tmp_path / "refined.json"
+    rc = main(["verify", str(FIX / "dubins3d-avoid-gt.npz"), "--epsilon", "0.05", "--beta",
+               "1e-2", "--dt", "0.05", "--refined", "3", "--refined-train", "1000", "--quiet",
+               "--dt-check-samples", "0", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "bin 2:" in text and "recovered volume: uniform" in text
+    raw = json.loads(out.read_text())
+    assert len(raw["deltas"]) == 3 and len(raw["bins"]) == 3
+    assert raw["refined_fraction"] > 0 and raw["uniform"]["certified"]
