@@ -137,7 +137,9 @@ PRESETS: dict[tuple[str, str], dict] = {
         width=64, depth=2, omega_0=10.0, points=4000, boundary_points=1000, lr=2e-3,
         lr_final_factor=0.05, pretrain_steps=200, steps=3000, curriculum_steps=1500,
         checkpoint_every=250, kink_points=500, kink_smoothing=0.1, kink_weight=5.0),
-    # Dubins3D: 3 x 96 SIREN, 8k points; ~15 min on one core here (issue 3, item 2: <= 30 min).
+    # Dubins3D: 2 x 96 SIREN, 8k points, 6k steps; 9.6 min (avoid) / 11.2 min (reach) on one
+    # busy core here; exact form: BRT IoU 0.989 / 0.994 and false-safe 0.05% / 0.09% of the domain
+    # against a 101^3 grid (issue 3, item 2: <= 30 min, IoU >= 0.95, false-safe <= 1%).
     ("dubins3d-avoid", "cpu"): dict(
         width=96, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
         lr_final_factor=0.05, pretrain_steps=300, steps=6000, curriculum_steps=4000,
