@@ -189,3 +189,39 @@ def test_cli_train_smoke(tmp_path, capsys):
                               str(tmp_path / "cli2")])
     assert args.func(args) == 2
     assert "unknown preset 'nope'" in capsys.readouterr().err
+
+
+class _Drifter(hj_envs.ControlAffineSystem):
+    """A user's own (unregistered) 1-D system: x' = 0.5 + u, |u| <= 0.2, target |x| <= 0.1."""
+
+    name = "user-drifter"
+    state_names = ("x",)
+    control_names = ("u",)
+
+    def __init__(self):
+        self._setup(mode="avoid", horizon=0.5, control_set=hj_envs.Box([-0.2], [0.2]),
+                    domain=((-1.0,), (1.0,)))
+
+    def drift(self, s, ops):
+        return [0.5]
+
+    def control_matrix(self, s, ops):
+        return [[1.0]]
+
+    def target_columns(self, s, ops):
+        return ops.abs(s[0]) - 0.1
+
+    def params(self):
+        return {}
+
+
+def test_user_defined_system_trains_and_loads(tmp_path):
+    system = _Drifter()
+    cfg = preset(system, "cpu", steps=6, curriculum_steps=3, points=64, width=8, depth=1,
+                 checkpoint_every=3, progress=False, kink_points=8)
+    res = train(system, cfg, tmp_path / "user")
+    assert res.steps == 6
+    with pytest.raises(ValueError, match="cannot rebuild its system"):
+        load_value_function(tmp_path / "user")
+    vf = load_value_function(tmp_path / "user", system=_Drifter())
+    assert vf.fingerprint() == res.value_function.fingerprint()
