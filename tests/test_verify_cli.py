@@ -17,9 +17,12 @@ def test_cli_writes_a_bound_certificate(tmp_path, capsys):
     out = tmp_path / "cert.json"
     rc = main(["verify", str(FIX / "dubins3d-reach-gt.npz"), "--epsilon", "0.02", "--beta",
                "1e-3", "--dt", "0.05", "--quiet", "--dt-check-samples", "200",
-               "--shard-size", "400", "--out", str(out)])
+               "--shard-size", "400", "--validate", "3000", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0 and "delta_hat" in text and "With probability at least" in text
+    assert "validation:" in text
+    val = json.loads(out.read_text())["extra"]["validation"]
+    assert val["samples"] == 3000 and val["failure_rate"] <= val["failure_rate_upper"] < 0.02
     from hj_envs.ground_truth import load_ground_truth
 
     cert = load_certificate(out, load_ground_truth(FIX / "dubins3d-reach-gt.npz"))
