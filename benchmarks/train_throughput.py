@@ -104,17 +104,20 @@ def plot(curves: dict[str, list[dict]], png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for label, rows in curves.items():
-        ax.plot([r["wall_seconds"] / 60 for r in rows], [r["iou"] for r in rows], "o-",
-                label=label)
-    ax.axhline(0.95, color="gray", ls="--", lw=1, label="IoU 0.95")
-    ax.set_xlabel("training wall time (min, one CPU thread)")
-    ax.set_ylabel("BRT IoU vs grid ground truth")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title("Dubins3D, cpu preset")
+        axes[0].plot([r["wall_seconds"] / 60 for r in rows], [r["iou"] for r in rows], "o-",
+                     label=label)
+        axes[1].plot([r["step"] for r in rows], [r["iou"] for r in rows], "o-", label=label)
+    axes[0].set_xlabel("training wall time (min, one CPU thread, shared machine)")
+    axes[1].set_xlabel("step (curriculum reaches tau = T at pretraining + 4000)")
+    for ax in axes:
+        ax.axhline(0.95, color="gray", ls="--", lw=1, label="IoU 0.95")
+        ax.set_ylabel("BRT IoU at tau = T vs grid ground truth")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[1].legend()
+    fig.suptitle("Dubins3D, cpu preset: exact vs vanilla")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=120)
@@ -137,8 +140,13 @@ def main() -> int:
     p.add_argument("--samples", type=int, default=100_000)
     p.add_argument("--png", default="benchmarks/results/train_iou_vs_time.png")
     p.add_argument("--json", default=None, help="write all figures to this JSON file")
+    p.add_argument("--replot", default=None, help="redraw the PNG from a JSON written by --json")
     args = p.parse_args()
     out: dict = {}
+    if args.replot:
+        plot(json.loads(Path(args.replot).read_text())["iou_curves"], Path(args.png))
+        print(f"saved {args.png}")
+        return 0
     if not args.skip_throughput:
         out["throughput"] = []
         for w in [int(v) for v in args.widths.split(",")]:
