@@ -91,11 +91,23 @@ def _check_finite(step: int, terms: dict[str, torch.Tensor], out_dir: Path) -> N
                 f"enable --grad-clip, or check the system's dynamics/target for NaNs.")
 
 
+def _complete(row: dict) -> bool:
+    """A CSV row written in full (a SIGKILL can cut the last line short)."""
+    if any(row.get(k) is None for k in LOG_FIELDS) or None in row:
+        return False
+    try:
+        int(row["step"])
+        float(row["wall_s"])
+    except ValueError:
+        return False
+    return True
+
+
 def _open_log(path: Path, keep_until: int | None) -> tuple:
     """Open the CSV log for appending; on resume drop rows past the checkpoint step."""
     if keep_until is not None and path.exists():
         with open(path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= keep_until]
+            rows = [r for r in csv.DictReader(f) if _complete(r) and int(r["step"]) <= keep_until]
         tmp = path.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
