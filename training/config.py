@@ -153,10 +153,12 @@ PRESETS: dict[tuple[str, str], dict] = {
         width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
         lr_final_factor=0.1, pretrain_steps=300, steps=4000, curriculum_steps=3000,
         checkpoint_every=250),
+    # Rocket: l(x) spans about [-10, 130] over the domain, so the network's output is scaled
+    # by 50 (V - l reaches tens of units within the horizon).
     ("rocket-landing", "cpu"): dict(
         width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
         lr_final_factor=0.1, pretrain_steps=300, steps=4000, curriculum_steps=3000,
-        checkpoint_every=250),
+        checkpoint_every=250, output_scale=50.0),
     # Any other (e.g. user-defined) system: a modest CPU default.
     ("*", "cpu"): dict(
         width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
