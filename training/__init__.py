@@ -3,8 +3,19 @@
 Public API::
 
     from training import train, TrainConfig, preset, load_value_function, import_reference
+    result = train(system, preset("dubins3d-avoid", "cpu"), "runs/dubins3d-avoid")
     vf = load_value_function("runs/dubins3d-avoid", device="cpu")   # vf.value / vf.gradient
     vf = training.random_value_function(system, width=512, depth=3, seed=0)
+    vf = training.load_pretrained("dubins3d-avoid")     # shipped: dubins3d-avoid, dubins3d-reach,
+                                                        # single-integrator
+    vf = import_reference(".../deepreach-verification/dubins3d-avoid-poor")  # published nets
+
+Command line: ``hjr train SYSTEM --preset cpu --out DIR [--resume] [--FIELD VALUE ...]`` and
+``hjr import-reference DIR --out OUT``. Modules: :mod:`training.networks` (SIREN),
+:mod:`training.value_function` (encoding, parameterisations, fast gradient),
+:mod:`training.losses`, :mod:`training.sampling`, :mod:`training.config` (config + presets),
+:mod:`training.loop`, :mod:`training.checkpoint`, :mod:`training.io`, :mod:`training.reference`,
+:mod:`training.evaluate`.
 """
 
 from __future__ import annotations
