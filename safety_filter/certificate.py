@@ -82,6 +82,7 @@ def write_json_atomic(path: str | os.PathLike | None, obj: dict) -> str:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
+            os.fchmod(fd, 0o644)  # mkstemp makes 0600; a certificate is meant to be read
             with os.fdopen(fd, "w") as fh:
                 fh.write(text)
                 fh.flush()

@@ -28,6 +28,7 @@ def test_round_trip_preserves_result(tmp_path, reach_case):
     text = res.to_json(path)
     assert json.loads(path.read_text()) == json.loads(text)
     assert [p.name for p in path.parent.iterdir()] == ["cert.json"]  # no temp file left
+    assert path.stat().st_mode & 0o044  # readable by others, unlike mkstemp's default
     raw = json.loads(text)
     assert raw["schema_version"] == SCHEMA_VERSION and raw["certified"] is True
     assert raw["value_function"] == vf.fingerprint() and raw["system"] == vf.system.spec()
