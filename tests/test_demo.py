@@ -1,0 +1,43 @@
+"""The shipped verified model: its certificate is bound to the shipped weights, and ``hjr demo``
+shows the filter removing every collision of the greedy agent."""
+
+import json
+
+import pytest
+
+from hj_envs.cli import main
+from safety_filter.pretrained import load_verified, verified_names
+
+
+def test_shipped_certificates_bind_to_shipped_weights():
+    names = verified_names()
+    assert "dubins3d-avoid" in names
+    for name in names:
+        vf, cert = load_verified(name)  # raises if the weights changed after verification
+        assert cert["certified"] and cert["epsilon"] <= 1e-3 and cert["beta"] <= 1e-16
+        assert cert["n_samples"] >= 75683
+
+
+def test_unknown_verified_model():
+    with pytest.raises(ValueError, match="no shipped verified model"):
+        load_verified("dubins9d")
+
+
+def test_hjr_demo(tmp_path, capsys):
+    out = tmp_path / "demo.png"
+    assert main(["demo", "--episodes", "3", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    rows = {line.split()[0] + (" +" if "+ filter" in line else ""): line.split()
+            for line in text.splitlines() if line.startswith("greedy")}
+    assert float(rows["greedy"][1]) == 1.0          # greedy: every episode collides
+    assert float(rows["greedy +"][3]) == 0.0        # filtered: none does
+    assert out.stat().st_size > 10_000
+
+
+def test_hjr_list_json(capsys):
+    assert main(["list", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["system"] for r in rows} >= {"dubins3d-avoid", "dubins3d-reach",
+                                            "multi-vehicle-collision", "rocket-landing"}
+    assert next(r for r in rows if r["system"] == "dubins3d-avoid")["env_id"] == \
+        "hj_envs/Dubins3DAvoid-v0"
