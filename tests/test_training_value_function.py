@@ -194,3 +194,34 @@ def test_target_feature_gradient(param):
     # the last feature is l(x) / scale
     e = vf.features(x, tau)
     assert torch.allclose(e[:, -1], system.target(x) / enc.target_scale)
+
+
+@pytest.mark.skipif(not REF.exists(), reason="reference networks not present")
+def test_import_reference_refuses_tampering_and_cli(tmp_path, capsys):
+    import argparse
+    import shutil
+
+    from training import cli
+
+    src = REF / "dubins3d-avoid-poor"
+    bad = tmp_path / "bad"
+    shutil.copytree(src, bad)
+    (bad / "config.json").chmod(0o644)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["sha256"] = "0" * 64
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="sha256"):
+        import_reference(bad)
+    cfg = json.loads((src / "config.json").read_text())
+    cfg["check_points"][0]["V"] += 0.01
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="check points"):
+        import_reference(bad)
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    args = parser.parse_args(["import-reference", str(src), "--out", str(tmp_path / "conv")])
+    assert args.func(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    vf = load_value_function(tmp_path / "conv", system="dubins3d-avoid")
+    assert vf.fingerprint()["sha256"] == out["sha256"]
+    assert vf.parameterization == "vanilla" and len(vf.net.layers) == 4
