@@ -80,7 +80,8 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
     from safety_filter.refined import refined_verify  # noqa: PLC0415
 
     res = refined_verify(vf, args.epsilon, args.beta, args.seed, bins=args.refined,
-                         n_train=args.refined_train, rollout_config=config,
+                         n_train=args.refined_train, target=args.refined_target,
+                         rollout_config=config,
                          n_samples=args.n_samples, exact_n=args.exact_n, robust_k=args.robust_k,
                          max_iterations=args.max_iterations, shard_size=args.shard_size,
                          executor=executor, dt_check_samples=args.dt_check_samples,
@@ -125,6 +126,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="refined (binned) correction with BINS bins instead of the uniform one")
     p.add_argument("--refined-train", type=int, default=20000, metavar="N",
                    help="rollouts that train the refined correction's predictor")
+    p.add_argument("--refined-target", choices=("error", "cost"), default="error",
+                   help="what the bin predictor learns: V - J (default) or the cost J (paper)")
     p.add_argument("--ray", action="store_true", help="run shards on Ray (extra 'distributed')")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")

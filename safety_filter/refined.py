@@ -5,9 +5,14 @@ errors shrinks the recovered set everywhere. The refined correction verifies reg
 
 1. ``n_train`` states ``x`` uniform on the domain are rolled out in full (no shortcuts) to get their
    costs ``J(x) = min_k l(x_k)``;
-2. a small MLP ``p(x)`` is fit to ``J`` (mean squared error on the standardised cost; inputs are the
-   state scaled to ``[-1, 1]`` with ``(sin, cos)`` for periodic dimensions) -- a learned predictor of
-   how close to failure a state is;
+2. a small MLP ``p(x)`` is fit (mean squared error on the standardised target; inputs are the state
+   scaled to ``[-1, 1]`` with ``(sin, cos)`` for periodic dimensions) to either
+   ``target="cost"``: ``J(x)`` itself, the paper's choice (how close to failure a state is), or
+   ``target="error"``: ``s (V(x, T) - J(x))`` with ``s = +1`` avoid / ``-1`` reach, how optimistic
+   the learned value is at ``x`` (since ``J <= V`` holds for the true value, a large positive
+   error marks where the network claims more safety than the policy delivers). Bins of the error
+   separate "low value but safe" from "high value but failing" states, which bins of ``J`` (closely
+   aligned with ``V`` itself) do not; the default is ``"error"``;
 3. its output is split into ``bins`` bins at the quantiles of ``p`` over the training states, so
    each bin ``X_b = {x : e_b <= p(x) < e_{b+1}}`` holds about ``1 / bins`` of the domain;
 4. Algorithm 1 runs independently in each bin (``X = X_b``), giving ``delta_b``;
@@ -45,7 +50,7 @@ __all__ = ["BinRegion", "FailurePredictor", "RefinedResult", "refined_verify"]
 
 
 class FailurePredictor(nn.Module):
-    """MLP ``p(x)``: ``[B, n] -> [B]`` predicted (standardised) trajectory cost ``J``."""
+    """MLP ``p(x)``: ``[B, n] -> [B]``, the predicted (standardised) cost or value error."""
 
     def __init__(self, low, high, periodic_dims, hidden: int = 64, layers: int = 2):
         super().__init__()
@@ -190,7 +195,8 @@ def _fit_predictor(x: torch.Tensor, cost: torch.Tensor, system, seed: int, hidde
 
 def refined_verify(vf, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0, *,
                    bins: int = 10, n_train: int = 20_000, hidden: int = 64, layers: int = 2,
-                   epochs: int = 400, lr: float = 1e-2, uniform: VerificationResult | None = None,
+                   epochs: int = 400, lr: float = 1e-2, target: str = "error",
+                   uniform: VerificationResult | None = None,
                    volume_samples: int = 200_000, rollout_config: RolloutConfig | None = None,
                    device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
                    progress: bool = True, **verify_kwargs) -> RefinedResult:
@@ -199,6 +205,8 @@ def refined_verify(vf, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0
     check_value_function(vf)
     if isinstance(bins, bool) or int(bins) < 1:
         raise ValueError(f"bins must be an integer >= 1, got {bins!r}")
+    if target not in ("cost", "error"):
+        raise ValueError(f"target must be 'cost' or 'error', got {target!r}")
     if int(n_train) < 10 * int(bins):
         raise ValueError(f"n_train={n_train} is too small for {bins} bins (need >= 10 per bin)")
     config = rollout_config or RolloutConfig()
@@ -207,8 +215,12 @@ def refined_verify(vf, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0
     gen.manual_seed(derive_seed(seed, 3_000_000))
     x = system.sample_domain(int(n_train), generator=gen, dtype=dtype, device=device)
     res = rollout(vf, x, config, full=True)
-    predictor, train = _fit_predictor(x, res.cost, system, derive_seed(seed, 3_000_001) % 2**31,
+    y = res.cost
+    if target == "error":
+        y = system.sign * (_values(vf, x, system.horizon) - res.cost)
+    predictor, train = _fit_predictor(x, y, system, derive_seed(seed, 3_000_001) % 2**31,
                                       hidden, layers, epochs, lr)
+    train["target"] = target
     with torch.no_grad():
         p = predictor(x.to(torch.float32).cpu())
     qs = torch.linspace(0, 1, int(bins) + 1)[1:-1]

@@ -29,7 +29,7 @@ def refined():
     system = SingleIntegrator(mode="avoid", horizon=T)
     truth = analytic_value_function(system)
     poor = _Bump(truth)
-    res = refined_verify(poor, 0.02, 1e-3, seed=0, bins=10, n_train=4000, epochs=300,
+    res = refined_verify(poor, 0.02, 1e-3, seed=0, bins=10, n_train=4000, epochs=300, target="cost",
                          volume_samples=100_000, rollout_config=RolloutConfig(dt=0.05),
                          progress=False, shard_size=400, dt_check_samples=0,
                          min_acceptance=0.01)
@@ -63,9 +63,31 @@ def test_refined_recovered_set_is_still_safe(refined):
     assert "bins converged" in res.guarantee
 
 
+def test_error_target_bins_separate_the_bump():
+    """Bins of the predicted value error V - J put the bump's states in one bin."""
+    system = SingleIntegrator(mode="avoid", horizon=T)
+    poor = _Bump(analytic_value_function(system))
+    res = refined_verify(poor, 0.02, 1e-3, seed=0, bins=10, n_train=4000, epochs=300,
+                         target="error", volume_samples=100_000,
+                         rollout_config=RolloutConfig(dt=0.05), progress=False, shard_size=400,
+                         dt_check_samples=0, min_acceptance=0.01)
+    assert res.train["target"] == "error"
+    certified = [r for r in res.bins if r.certified]
+    assert len(certified) >= 9
+    # only the top-error bin needs the bump's large shift; the others need (almost) none
+    big = [r for r in certified if r.delta > 0.1]
+    assert len(big) == 1 and res.bins[-1].delta > 0.1
+    assert res.volume_gain > 0.1
+    x = system.sample_domain(100_000, torch.Generator().manual_seed(12))
+    rec = res.recovered_mask(poor, x)
+    assert float((analytic_value_function(system).value(x, T)[rec] <= 0).float().mean()) <= 0.02
+
+
 def test_refined_bad_input():
     system = SingleIntegrator(mode="avoid", horizon=T)
     with pytest.raises(ValueError, match="bins"):
         refined_verify(analytic_value_function(system), 0.02, 1e-3, bins=0)
     with pytest.raises(ValueError, match="n_train"):
         refined_verify(analytic_value_function(system), 0.02, 1e-3, bins=10, n_train=50)
+    with pytest.raises(ValueError, match="target"):
+        refined_verify(analytic_value_function(system), 0.02, 1e-3, target="luck")
