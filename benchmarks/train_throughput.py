@@ -110,7 +110,7 @@ def plot(curves: dict[str, list[dict]], png: Path) -> None:
                      label=label)
         axes[1].plot([r["step"] for r in rows], [r["iou"] for r in rows], "o-", label=label)
     axes[0].set_xlabel("training wall time (min, one CPU thread, shared machine)")
-    axes[1].set_xlabel("step (curriculum reaches tau = T at pretraining + 4000)")
+    axes[1].set_xlabel("step (the tau curriculum reaches T at 2/3 of the steps)")
     for ax in axes:
         ax.axhline(0.95, color="gray", ls="--", lw=1, label="IoU 0.95")
         ax.set_ylabel("BRT IoU at tau = T vs grid ground truth")
