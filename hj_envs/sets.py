@@ -102,7 +102,9 @@ class Ball(InputSet):
     def extreme_point(self, direction: torch.Tensor) -> torch.Tensor:
         c = torch.as_tensor(self.center, dtype=direction.dtype, device=direction.device)
         norm = direction.norm(dim=-1, keepdim=True)
-        unit = torch.where(norm > 0, direction / norm.clamp_min(1e-300), torch.zeros_like(direction))
+        # clamp with the dtype's smallest normal number (1e-300 is 0 in float32: 0/0 gradients)
+        safe = norm.clamp_min(torch.finfo(direction.dtype).tiny)
+        unit = torch.where(norm > 0, direction / safe, torch.zeros_like(direction))
         return c + self.radius * unit
 
     def project(self, u: np.ndarray) -> np.ndarray:

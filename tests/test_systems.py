@@ -179,3 +179,15 @@ def test_spec_round_trip():
         again = hj_envs.system_from_spec(s.spec())
         assert again.same_as(s) and type(again) is type(s)
     assert not hj_envs.make_system("dubins3d-avoid").same_as(hj_envs.make_system("dubins3d-reach"))
+
+
+def test_ball_extreme_point_zero_direction_has_finite_gradient():
+    for dtype in (torch.float32, torch.float64):
+        ball = Ball([0.0, 0.0], 1.0)
+        d = torch.zeros(2, 2, dtype=dtype, requires_grad=True)
+        u = ball.extreme_point(d)
+        assert torch.all(u == 0)
+        u.sum().backward()
+        assert torch.isfinite(d.grad).all()
+        e = torch.tensor([[3.0, 4.0]], dtype=dtype)
+        torch.testing.assert_close(ball.extreme_point(e), torch.tensor([[0.6, 0.8]], dtype=dtype))
