@@ -62,6 +62,20 @@ def _lin_comb(coeffs: Sequence[Column], cols: Sequence[Column]) -> Column:
     return total
 
 
+def _apply_matrix(acc: list[Column], M: list[list[Column]], v: Sequence[Column],
+                  structure: tuple) -> list[Column]:
+    """``acc + M v`` row by row, visiting only the structural non-zeros of ``M``."""
+    out = list(acc)
+    for i, terms in enumerate(structure):
+        total = out[i]
+        for j, c in terms:
+            vj = v[j]
+            term = vj if c == 1.0 else (M[i][j] * vj if c is None else c * vj)
+            total = term if _is_zero(total) else total + term
+        out[i] = total
+    return out
+
+
 def _stack(cols: Sequence[Column], like: torch.Tensor) -> torch.Tensor:
     """Stack columns into ``[B, k]``, broadcasting scalar entries to the batch of ``like``."""
     batch = like.shape[:-1]
@@ -170,14 +184,34 @@ class ControlAffineSystem:
         self, s: Sequence[Column], u: Sequence[Column], ops: type, d: Sequence[Column] | None = None
     ) -> list[Column]:
         """``f(x) + G(x) u (+ E(x) d)`` on columns."""
-        f = self.drift(s, ops)
-        G = self.control_matrix(s, ops)
-        out = [_add(fi, _lin_comb(Gi, u)) for fi, Gi in zip(f, G)]
+        out = self.drift(s, ops)
+        out = _apply_matrix(out, self.control_matrix(s, ops), u, self._structure("control"))
         if d is not None:
             E = self.disturbance_matrix(s, ops)
             if E is not None:
-                out = [_add(oi, _lin_comb(Ei, d)) for oi, Ei in zip(out, E)]
+                out = _apply_matrix(out, E, d, self._structure("disturbance"))
         return out
+
+    def _structure(self, which: str) -> tuple:
+        """Sparsity of ``G`` (or ``E``), found once per instance: for each row, the pairs
+        ``(j, c)`` of its non-zero entries, ``c`` the constant or None for a state-dependent one.
+        Evaluated on a torch batch, where constants come back as numbers and the rest as tensors;
+        it lets the hot float path skip zero and unit factors without testing each one."""
+        key = "_structure_" + which
+        cached = self.__dict__.get(key)
+        if cached is None:
+            lo = torch.tensor(self.domain_low, dtype=torch.float64)
+            hi = torch.tensor(self.domain_high, dtype=torch.float64)
+            probe = list((0.5 * (lo + hi)).unsqueeze(0).unbind(-1))
+            M = (self.control_matrix(probe, TorchOps) if which == "control"
+                 else self.disturbance_matrix(probe, TorchOps))
+            cached = tuple(
+                tuple((j, None if isinstance(g, torch.Tensor) else float(g))
+                      for j, g in enumerate(row)
+                      if isinstance(g, torch.Tensor) or g != 0)
+                for row in M)
+            self.__dict__[key] = cached
+        return cached
 
     def wrap_columns(self, s: list[Column]) -> list[Column]:
         """Wrap periodic components into ``[low, high)`` of the domain."""
