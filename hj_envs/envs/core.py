@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -112,8 +113,9 @@ class ReachabilityEnv(gym.Env):
         self.observation_space = observation_space_for(system)
         m = system.control_dim
         self.action_space = gym.spaces.Box(-1.0, 1.0, (m,), dtype=np.float32)
-        self._c_lo = np.asarray(system.control_set.bounds[0])
-        self._c_span = np.asarray(system.control_set.bounds[1]) - self._c_lo
+        lo, hi = system.control_set.bounds
+        self._c_lo = tuple(lo)
+        self._c_span = tuple(h - l for l, h in zip(lo, hi))
         self._is_box = type(system.control_set).__name__ == "Box"
         self._s: list[float] = []
         self._steps = 0
@@ -161,16 +163,19 @@ class ReachabilityEnv(gym.Env):
         return self._obs(), self._info()
 
     def control_of(self, action: np.ndarray) -> list[float]:
-        """The physical control for an action in ``[-1, 1]^m``."""
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (self.system.control_dim,):
-            raise ValueError(f"action must have {self.system.control_dim} entries, got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a}")
-        u = self._c_lo + 0.5 * (np.clip(a, -1.0, 1.0) + 1.0) * self._c_span
+        """The physical control for an action in ``[-1, 1]^m`` (clipped; then projected onto the
+        control set when it is not a box). Plain-float arithmetic: this is the env's hot path."""
+        a = np.asarray(action, dtype=np.float64).ravel().tolist()
+        if len(a) != self.system.control_dim:
+            raise ValueError(f"action must have {self.system.control_dim} entries, got {len(a)}")
+        u = []
+        for v, lo, span in zip(a, self._c_lo, self._c_span):
+            if not math.isfinite(v):
+                raise ValueError(f"action must be finite, got {a}")
+            u.append(lo + 0.5 * ((-1.0 if v < -1.0 else 1.0 if v > 1.0 else v) + 1.0) * span)
         if not self._is_box:
-            u = self.system.control_set.project(u)
-        return u.tolist()
+            u = self.system.control_set.project(np.asarray(u)).tolist()
+        return u
 
     def step(self, action):
         if not self._s:
