@@ -28,13 +28,13 @@ import io
 import itertools
 import json
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from hj_envs.fileio import atomic_write_bytes
 from hj_envs.system import ControlAffineSystem
 from hj_envs.value import ValueFunction, as_tau
 
@@ -319,9 +319,9 @@ class GridValueFunction(ValueFunction):
         npz.parent.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
         np.savez_compressed(buf, values=self.values, taus=self.taus)
-        _atomic_write(npz, buf.getvalue())
+        atomic_write_bytes(npz, buf.getvalue())
         text = json.dumps(self.metadata_dict(), indent=1, sort_keys=True) + "\n"
-        _atomic_write(js, text.encode())
+        atomic_write_bytes(js, text.encode())
         return npz, js
 
     def __repr__(self) -> str:
@@ -336,21 +336,6 @@ def _paths(path: str | os.PathLike) -> tuple[Path, Path]:
     if p.suffix != ".npz":
         p = p.with_name(p.name + ".npz")
     return p, p.with_suffix(".json")
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o644)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_ground_truth(
