@@ -28,7 +28,7 @@ import torch
 from hj_envs.ops import TorchOps
 from hj_envs.sets import InputSet
 
-__all__ = ["ControlAffineSystem", "Column", "MODES"]
+__all__ = ["ControlAffineSystem", "Column", "MODES", "canonical"]
 
 Column = Any  # a float, a NumPy array [B] or a torch tensor [B]
 MODES = ("avoid", "reach")
@@ -338,7 +338,7 @@ class ControlAffineSystem:
         return {"name": self.name, "mode": self.mode, "params": self.params()}
 
     def same_as(self, other: ControlAffineSystem) -> bool:
-        return _canon(self.spec()) == _canon(other.spec())
+        return canonical(self.spec()) == canonical(other.spec())
 
     def describe(self) -> str:
         return (
@@ -351,12 +351,12 @@ class ControlAffineSystem:
         return f"{type(self).__name__}({args})"
 
 
-def _canon(obj: Any) -> Any:
+def canonical(obj: Any) -> Any:
     """Canonical form for comparison: floats rounded to 12 significant digits."""
     if isinstance(obj, dict):
-        return {k: _canon(v) for k, v in sorted(obj.items())}
+        return {k: canonical(v) for k, v in sorted(obj.items())}
     if isinstance(obj, (list, tuple)):
-        return [_canon(v) for v in obj]
+        return [canonical(v) for v in obj]
     if isinstance(obj, float):
         return float(f"{obj:.12g}")
     return obj

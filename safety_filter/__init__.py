@@ -18,10 +18,11 @@ from safety_filter.scenario import (
 )
 from safety_filter.validate import ValidationReport, validate
 from safety_filter.verify import EmptyLevelSetError, VerificationResult, verify
+from safety_filter.wrapper import SafetyFilterWrapper, delta_from_certificate
 
 __all__ = [
     "SCHEMA_VERSION", "EmptyLevelSetError", "RefinedResult", "RolloutConfig", "RolloutResult",
-    "ValidationReport", "VerificationResult", "check_dt", "clopper_pearson_upper",
+    "SafetyFilterWrapper", "ValidationReport", "VerificationResult", "check_dt", "clopper_pearson_upper",
     "exact_sample_count", "load_certificate", "paper_sample_count", "refined_verify", "rollout",
-    "sample_count", "validate", "verify",
+    "delta_from_certificate", "sample_count", "validate", "verify",
 ]

@@ -18,9 +18,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from hj_envs.fileio import atomic_write_text
+from hj_envs.system import canonical
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "check_binding", "load_certificate", "result_to_dict",
            "write_certificate"]
@@ -78,42 +80,19 @@ def write_json_atomic(path: str | os.PathLike | None, obj: dict) -> str:
     """``json.dumps(obj)`` (non-finite floats as strings), written atomically when ``path``."""
     text = json.dumps(_enc(obj), indent=1, sort_keys=False)
     if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            os.fchmod(fd, 0o644)  # mkstemp makes 0600; a certificate is meant to be read
-            with os.fdopen(fd, "w") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_text(path, text)
     return text
-
-
-def _canon(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _canon(v) for k, v in sorted(obj.items())}
-    if isinstance(obj, (list, tuple)):
-        return [_canon(v) for v in obj]
-    if isinstance(obj, float):
-        return float(f"{obj:.12g}")
-    return obj
 
 
 def check_binding(cert: dict, vf) -> None:
     """``ValueError`` unless the certificate dict was issued for ``vf`` and ``vf.system``."""
     fp = _enc(dict(vf.fingerprint()))
-    if _canon(cert["value_function"]) != _canon(fp):
+    if canonical(cert["value_function"]) != canonical(fp):
         raise ValueError(
             "certificate does not belong to this value function: certificate fingerprint "
             f"{cert['value_function']} vs value function {fp}")
     spec = _enc(vf.system.spec())
-    if _canon(cert["system"]) != _canon(spec):
+    if canonical(cert["system"]) != canonical(spec):
         raise ValueError(f"certificate is for system {cert['system']}, value function's system "
                          f"is {spec}")
 

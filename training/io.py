@@ -123,9 +123,9 @@ def _resolve_system(meta: dict, where: Path, system: ControlAffineSystem | str |
 
 
 def _spec_equal(a: dict, b: dict) -> bool:
-    from hj_envs.system import _canon
+    from hj_envs.system import canonical
 
-    return _canon(a) == _canon(b)
+    return canonical(a) == canonical(b)
 
 
 def load_value_function(
