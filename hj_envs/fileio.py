@@ -10,7 +10,8 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "sha256_file"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "read_verified",
+           "sha256_file"]
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -47,3 +48,18 @@ def sha256_file(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def read_verified(path: str | os.PathLike, expected_sha256: str | None, owner: str,
+                  problem: str = "corrupt or truncated") -> bytes:
+    """The bytes of ``path``, refused (``ValueError``) unless their sha256 is ``expected_sha256``
+    as recorded in ``owner`` (the metadata file that names it); ``FileNotFoundError`` if absent."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{owner}: the file it names, {path}, is missing")
+    data = path.read_bytes()
+    sha = hashlib.sha256(data).hexdigest()
+    if sha != expected_sha256:
+        raise ValueError(f"{path}: sha256 {sha} does not match {owner}'s {expected_sha256} "
+                         f"({problem})")
+    return data

@@ -12,7 +12,8 @@ stays well inside the recovered set, and replaced by the value function's optima
 
 Inside the certified set the safe control keeps the state there (with the certificate's
 probability); the margin absorbs the look-ahead's discretisation. ``info`` gains
-``filter_active`` (bool), ``agent_action`` and ``safe_value`` (``V`` at the new state).
+``filter_active`` (bool), ``agent_action`` and ``lookahead_value`` (``V`` at the state the agent's
+action leads to: the new state itself whenever the filter let the action pass).
 """
 
 from __future__ import annotations
@@ -144,5 +145,5 @@ class SafetyFilterWrapper(gym.Wrapper):
         self.steps += 1
         self.interventions += int(active)
         info = dict(info, filter_active=active, agent_action=agent_action,
-                    safe_value=self._value(base.state.tolist(), self._tau(False)))
+                    lookahead_value=value)
         return obs, reward, terminated, truncated, info

@@ -23,6 +23,7 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
+from hj_envs.fileio import read_verified
 from training.io import atomic_write_bytes, atomic_write_json, package_version
 
 __all__ = ["STATE_SCHEMA", "TrainState", "load_train_state", "save_train_state"]
@@ -89,13 +90,7 @@ def load_train_state(run_dir: Path) -> tuple[TrainState, dict]:
     if meta.get("schema") != STATE_SCHEMA or meta.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{path}: not a training checkpoint of schema {STATE_SCHEMA} v1")
     f = run_dir / str(meta.get("state_file"))
-    if not f.is_file():
-        raise FileNotFoundError(f"{path}: its state file {f} is missing")
-    data = f.read_bytes()
-    sha = hashlib.sha256(data).hexdigest()
-    if sha != meta.get("sha256"):
-        raise ValueError(f"{f}: sha256 {sha} does not match state.json's {meta.get('sha256')} "
-                         "(corrupt or truncated checkpoint)")
+    data = read_verified(f, meta.get("sha256"), str(path), "corrupt or truncated checkpoint")
     try:
         t = safetensors.torch.load(data)
     except Exception as e:  # noqa: BLE001

@@ -127,6 +127,12 @@ class TrainConfig:
 _PAPER = dict(width=512, depth=3, points=65000, lr=2e-5, steps=100000, curriculum_steps=90000,
               pretrain_steps=2000, boundary_points=10000)
 
+#: Dubins3D cpu preset, shared by avoid and reach
+_DUBINS3D_CPU = dict(
+    width=96, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
+    lr_final_factor=0.05, pretrain_steps=300, steps=6000, curriculum_steps=4000,
+    checkpoint_every=250)
+
 #: ``(system registry name, preset) -> field overrides``; "*" applies to every system
 PRESETS: dict[tuple[str, str], dict] = {
     ("*", "paper"): _PAPER,
@@ -140,14 +146,8 @@ PRESETS: dict[tuple[str, str], dict] = {
     # Dubins3D: 2 x 96 SIREN, 8k points, 6k steps; 9.6 min (avoid) / 11.2 min (reach) on one
     # busy core here; exact form: BRT IoU 0.989 / 0.994 and false-safe 0.05% / 0.09% of the domain
     # against a 101^3 grid (issue 3, item 2: <= 30 min, IoU >= 0.95, false-safe <= 1%).
-    ("dubins3d-avoid", "cpu"): dict(
-        width=96, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
-        lr_final_factor=0.05, pretrain_steps=300, steps=6000, curriculum_steps=4000,
-        checkpoint_every=250),
-    ("dubins3d-reach", "cpu"): dict(
-        width=96, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
-        lr_final_factor=0.05, pretrain_steps=300, steps=6000, curriculum_steps=4000,
-        checkpoint_every=250),
+    ("dubins3d-avoid", "cpu"): _DUBINS3D_CPU,
+    ("dubins3d-reach", "cpu"): _DUBINS3D_CPU,
     # Higher-dimensional systems: a short CPU run (a start, not a converged value).
     ("multi-vehicle-collision", "cpu"): dict(
         width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,

@@ -23,7 +23,7 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
-from hj_envs.fileio import atomic_write_bytes, atomic_write_json, sha256_file
+from hj_envs.fileio import atomic_write_bytes, atomic_write_json, read_verified, sha256_file
 from hj_envs.system import ControlAffineSystem
 from training.networks import Siren
 from training.value_function import InputEncoding, NeuralValueFunction
@@ -154,13 +154,8 @@ def load_value_function(
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{json_path}: unsupported schema_version {meta.get('schema_version')!r}")
     weights_path = json_path.parent / str(meta.get("weights_file", ""))
-    if not weights_path.is_file():
-        raise FileNotFoundError(f"{json_path}: weights file {weights_path} is missing")
-    data = weights_path.read_bytes()
-    sha = hashlib.sha256(data).hexdigest()
-    if sha != meta.get("sha256"):
-        raise ValueError(f"{weights_path}: sha256 {sha} does not match the metadata's "
-                         f"{meta.get('sha256')} (corrupt, truncated or swapped weights)")
+    data = read_verified(weights_path, meta.get("sha256"), str(json_path),
+                         "corrupt, truncated or swapped weights")
     try:
         state = safetensors.torch.load(data)
     except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
