@@ -266,6 +266,34 @@ class ControlAffineSystem:
         out = self.target_columns(x.unbind(-1), TorchOps)
         return out if isinstance(out, torch.Tensor) else torch.full(x.shape[:-1], float(out))
 
+    def target_and_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(l(x) [B], dl/dx [B, n])``, detached. By autograd here; systems may override it with
+        the closed form (value functions with the exact parameterization need it at every call)."""
+        self._check(x)
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            lx = self.target(xg)
+            (gl,) = torch.autograd.grad(lx.sum(), xg)
+        return lx.detach(), gl.detach()
+
+    def target_bounds(
+        self, x: torch.Tensor, time_left: float, dt: float
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Bounds ``(lower, upper)``, each ``[B]`` or None, on ``J = min_k l(x_k)`` for ``x: [B, n]``.
+
+        ``lower <= J <= upper`` for *every* admissible trajectory ``x_0 = x, ..., x_K`` of a
+        fixed-step Euler or RK4 integration with step ``dt`` and ``K = round(time_left / dt)``, the
+        inputs held over each step and anywhere in their sets, so the bounds hold under any policy.
+        Rollouts use them to stop trajectories whose outcome is decided (``lower > 0``: ``l`` never
+        reaches 0; ``upper < 0``: it must). The default is the rate bound
+        ``lower = l(x) - c * time_left`` with ``c = target_rate_bound`` (None when no rate is known)
+        and no upper bound; Dubins-type systems override it with heading-aware bounds
+        (:mod:`hj_envs.bounds`).
+        """
+        if self.target_rate_bound is None:
+            return None, None
+        return self.target(x) - self.target_rate_bound * float(time_left), None
+
     def _input_directions(self, x: torch.Tensor, p: torch.Tensor):
         s, pc = x.unbind(-1), p.unbind(-1)
         f = self.drift(s, TorchOps)

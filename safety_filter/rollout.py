@@ -12,13 +12,15 @@ step ``x_0, ..., x_K``. The trajectory's cost is ``J(x_0) = min_k l(x_k)``. A ro
 * reach: ``J > 0`` (the goal was never reached).
 
 Two sound shortcuts make the failure flags cheap (``full=False``): a trajectory is finished as soon
-as its outcome is decided -- avoid: ``l <= 0`` (failed) or ``l(x_k) > c (T - k dt)`` (it can no
-longer fail, where ``c = system.target_rate_bound`` bounds how fast ``l`` can fall per unit time);
-reach: ``l <= 0`` (succeeded) or ``l(x_k) > c (T - k dt)`` (can no longer succeed, failed). Finished
+as its outcome is decided. With ``(b_lo, b_up) = system.target_bounds(x_k, T - k dt, dt)``, bounds
+on ``min l`` over the remaining steps of *every* admissible trajectory (the rate bound ``l - c t``
+by default; Dubins-type systems add heading-aware bounds, :mod:`hj_envs.bounds`), the target is
+surely entered when ``l(x_k) <= 0`` or ``b_up < 0`` and surely missed when ``b_lo > 0``. Avoid: the
+first is a failure, the second a success; reach: the other way round. Because the bounds hold for
+any inputs, the shortcut never changes a flag (checked against ``full=True`` in the tests). Finished
 trajectories leave the batch at once, so later steps evaluate the value network on fewer states.
-Both integrators move a state by at most ``dt * sup|f|`` per step, so the bound also holds between
-the discrete steps. ``full=True`` runs every trajectory to the end and returns the exact ``J``
-(for histograms and the refined correction's training data). Nothing per-step is stored.
+``full=True`` runs every trajectory to the end and returns the exact ``J`` (for histograms and the
+refined correction's training data). Nothing per-step is stored.
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ from hj_envs.integrators import INTEGRATORS, step_tensor
 
 __all__ = ["RolloutConfig", "RolloutResult", "check_dt", "rollout"]
 
-#: absolute slack on the "can no longer fail" test, for float32 rounding of l
-_RATE_SLACK = 1e-5
+#: absolute slack on the "can no longer fail" test, for float32 rounding of the bound
+_BOUND_SLACK = 1e-5
 
 
 @dataclass(frozen=True)
@@ -105,7 +107,6 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
     K = config.steps(horizon)
     dt, method = config.dt, config.integrator
     avoid = system.mode == "avoid"
-    rate = system.target_rate_bound
     shortcuts = config.shortcuts and not full
     B = x0.shape[0]
     failed = torch.zeros(B, dtype=torch.bool, device=x0.device)
@@ -120,9 +121,12 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
             if k > 0:
                 cost = torch.minimum(cost, l)
         else:
+            lower, upper = system.target_bounds(x, time_left, dt)
             hit = l <= 0
-            if rate is not None:
-                hopeless = l > rate * time_left * (1 + 1e-6) + _RATE_SLACK
+            if upper is not None:  # l must reach 0 on every trajectory from here
+                hit = hit | (upper < -_BOUND_SLACK)
+            if lower is not None:  # l can no longer reach 0
+                hopeless = lower > _BOUND_SLACK
             else:
                 hopeless = torch.zeros_like(hit)
             if avoid:

@@ -94,3 +94,30 @@ def test_bad_rollout_settings():
     nan_vf = AnalyticValueFunction(system, lambda x, tau: x.norm(dim=-1) * torch.nan, name="nan")
     with pytest.raises(ValueError, match="non-finite"):
         rollout(nan_vf, torch.full((4, 2), 0.5), RolloutConfig(dt=0.1))
+
+
+@pytest.mark.parametrize("name", ["multi-vehicle-collision", "dubins3d-reach"])
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_heading_shortcuts_keep_verdicts_of_a_network_policy(name, method):
+    """Under a (random) network policy the heading-aware early exits change no flag and save work
+    against the rate bound alone."""
+    from hj_envs.system import ControlAffineSystem
+    from training import random_value_function
+
+    system = make_system(name)
+    vf = random_value_function(system, width=32, depth=2, seed=3)
+    x0 = system.sample_domain(400, torch.Generator().manual_seed(5))
+    cfg = RolloutConfig(dt=0.01, integrator=method)
+    full = rollout(vf, x0, cfg, full=True)
+    fast = rollout(vf, x0, cfg)
+    assert torch.equal(fast.failed, full.failed)
+    assert 0 < int(full.failed.sum()) < 400
+
+    class RateOnly(type(system)):
+        target_bounds = ControlAffineSystem.target_bounds
+
+    slow_system = RateOnly(**system.params())
+    vf_rate = random_value_function(slow_system, width=32, depth=2, seed=3)
+    rate = rollout(vf_rate, x0, cfg)
+    assert torch.equal(rate.failed, full.failed)
+    assert fast.state_steps < 0.8 * rate.state_steps

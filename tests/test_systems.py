@@ -191,3 +191,17 @@ def test_ball_extreme_point_zero_direction_has_finite_gradient():
         assert torch.isfinite(d.grad).all()
         e = torch.tensor([[3.0, 4.0]], dtype=dtype)
         torch.testing.assert_close(ball.extreme_point(e), torch.tensor([[0.6, 0.8]], dtype=dtype))
+
+
+@pytest.mark.parametrize("name", SYSTEM_NAMES)
+def test_target_gradient_matches_central_differences(name):
+    system = hj_envs.make_system(name)
+    x, _ = random_batch(system, b=200, seed=4)
+    lx, gl = system.target_and_gradient(x)
+    torch.testing.assert_close(lx, system.target(x))
+    h = 1e-6
+    for i in range(system.state_dim):
+        e = torch.zeros_like(x)
+        e[:, i] = h
+        fd = (system.target(x + e) - system.target(x - e)) / (2 * h)
+        torch.testing.assert_close(gl[:, i], fd, atol=1e-6, rtol=1e-6)

@@ -225,3 +225,32 @@ def test_import_reference_refuses_tampering_and_cli(tmp_path, capsys):
     vf = load_value_function(tmp_path / "conv", system="dubins3d-avoid")
     assert vf.fingerprint()["sha256"] == out["sha256"]
     assert vf.parameterization == "vanilla" and len(vf.net.layers) == 4
+
+
+def test_no_grad_paths_follow_parameter_updates():
+    """The no-grad kernels cache omega-scaled weights; an optimiser step or a load must refresh them."""
+    net = Siren(4, 16, 2, generator=torch.Generator().manual_seed(0)).double()
+    e = torch.randn(32, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+
+    def check():
+        y_ref = net(e)  # autograd path: no cache
+        with torch.no_grad():
+            y = net(e)
+            y2, _ = net.forward_with_input_gradient(e)
+        torch.testing.assert_close(y, y_ref.detach())
+        torch.testing.assert_close(y2, y_ref.detach().squeeze(-1))
+
+    check()
+    opt = torch.optim.SGD(net.parameters(), lr=1e-2)
+    net(e).pow(2).sum().backward()
+    opt.step()
+    check()
+    other = Siren(4, 16, 2, generator=torch.Generator().manual_seed(7)).double()
+    net.load_state_dict(other.state_dict())
+    check()
+    with torch.no_grad():
+        net.layers[1].bias.add_(1.0)
+    check()
+    net.float()  # new storage and dtype
+    e = e.float()
+    check()

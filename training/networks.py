@@ -87,8 +87,8 @@ class Siren(nn.Module):
         """``[B, d_in] -> [B, out_features]``."""
         h = e
         if not torch.is_grad_enabled():
-            for lin, w in zip(self.layers, self.omegas):
-                h = torch.addmm(lin.bias, h, lin.weight.t()).mul_(w).sin_()
+            for ws, b in self._scaled_weights():
+                h = torch.addmm(b, h, ws.t()).sin_()
             return self.out(h)
         for lin, w in zip(self.layers, self.omegas):
             h = torch.sin(w * lin(h))
@@ -118,20 +118,39 @@ class Siren(nn.Module):
         g = g @ self.layers[0].weight  # [B, d_in]
         return y, g
 
+    def _scaled_weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """``(omega_k W_k, omega_k b_k)`` per sine layer, cached until a parameter changes.
+
+        The cache key holds each parameter's storage, version counter (bumped by every in-place
+        update, e.g. an optimiser step), dtype and device, so a stale copy is never used.
+        """
+        key = tuple((p.data_ptr(), p._version, p.dtype, p.device)
+                    for lin in self.layers for p in (lin.weight, lin.bias))
+        cached = getattr(self, "_scaled_cache", None)
+        if cached is None or cached[0] != key:
+            scaled = [(lin.weight * w, lin.bias * w)
+                      for lin, w in zip(self.layers, self.omegas)]
+            self._scaled_cache = cached = (key, scaled)
+        return cached[1]
+
     def _value_and_input_gradient_inplace(self, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """No-grad twin of :meth:`forward_with_input_gradient` with fused/in-place kernels.
 
-        Reuses each layer's pre-activation buffer for ``sin`` and the derivative buffer for the
-        backward chain, which saves about half the memory traffic of the autograd-safe version.
+        With ``W'_k = omega_k W_k`` and ``b'_k = omega_k b_k`` (cached) the layer is
+        ``h_k = sin(z'_k)``, ``z'_k = W'_k h_{k-1} + b'_k``, and the chain becomes
+        ``dy/dh_0 = W'_1^T C_1 ... W'_L^T C_L w_out`` with ``C_k = diag(cos z'_k)``: no scaling
+        passes. Each layer's pre-activation buffer is reused for ``sin`` and its ``cos`` buffer
+        for the backward chain.
         """
         h = e
         derivs: list[torch.Tensor] = []
-        for lin, w in zip(self.layers, self.omegas):
-            z = torch.addmm(lin.bias, h, lin.weight.t()).mul_(w)
-            derivs.append(torch.cos(z).mul_(w))
+        for ws, b in self._scaled_weights():
+            z = torch.addmm(b, h, ws.t())
+            derivs.append(torch.cos(z))
             h = z.sin_()
         y = torch.addmm(self.out.bias, h, self.out.weight.t()).squeeze(-1)
         g = derivs[-1].mul_(self.out.weight[0])
+        scaled = self._scaled_weights()
         for k in range(len(self.layers) - 1, 0, -1):
-            g = torch.mm(g, self.layers[k].weight).mul_(derivs[k - 1])
-        return y, torch.mm(g, self.layers[0].weight)
+            g = torch.mm(g, scaled[k][0]).mul_(derivs[k - 1])
+        return y, torch.mm(g, scaled[0][0])

@@ -242,14 +242,6 @@ class NeuralValueFunction(ValueFunction):
             cols.append(self.system.target(x) / enc.target_scale)
         return torch.stack(cols, dim=-1)
 
-    def _target_and_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``l(x): [B]`` and ``dl/dx: [B, n]`` (constants w.r.t. the network parameters)."""
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
-            lx = self.system.target(xg)
-            (gl,) = torch.autograd.grad(lx.sum(), xg)
-        return lx.detach(), gl.detach()
-
     def _output(self, n: torch.Tensor, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         a = self.output_scale
         if self.parameterization == "vanilla":
@@ -286,7 +278,7 @@ class NeuralValueFunction(ValueFunction):
         gn_t = ge[:, 0] / self.encoding.time_scale
         need_l = self.parameterization != "vanilla" or self.encoding.target_scale > 0
         if need_l:
-            lx, gl = self._target_and_gradient(xd)
+            lx, gl = self.system.target_and_gradient(xd)
             if self.encoding.target_scale > 0:
                 gn_x = gn_x + (ge[:, -1] / self.encoding.target_scale).unsqueeze(-1) * gl
         if self.parameterization == "vanilla":

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import math
 
+import torch
+
+from hj_envs.bounds import straight_line_bounds
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
@@ -49,6 +52,27 @@ class Dubins3D(ControlAffineSystem):
 
     def target_columns(self, s, ops):
         return ops.sqrt(s[0] * s[0] + s[1] * s[1]) - self.radius
+
+    def target_and_gradient(self, x):
+        """``l = ||p|| - R`` and ``dl/dx = (p / ||p||, 0)`` (0 at the centre, a subgradient)."""
+        self._check(x)
+        r = torch.hypot(x[:, 0], x[:, 1])
+        inv = torch.where(r > 0, 1.0 / torch.where(r > 0, r, torch.ones_like(r)), torch.zeros_like(r))
+        grad = torch.zeros_like(x)
+        grad[:, 0] = x[:, 0] * inv
+        grad[:, 1] = x[:, 1] * inv
+        return r - self.radius, grad
+
+    def target_bounds(self, x, time_left, dt):
+        """Heading-aware bounds (:func:`hj_envs.bounds.straight_line_bounds`, one car, ``c_d = v``)
+        on the distance to the disk's centre, minus the radius."""
+        self._check(x)
+        px, py, th = x.unbind(-1)
+        v = self.velocity
+        lower, upper = straight_line_bounds(px, py, v * torch.cos(th), v * torch.sin(th),
+                                            drift_scale=v, omega=self.omega_max,
+                                            time_left=time_left, dt=dt)
+        return lower - self.radius, upper - self.radius
 
     def params(self) -> dict:
         return {

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import math
 
+import torch
+
+from hj_envs.bounds import straight_line_bounds
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
@@ -61,6 +64,45 @@ class MultiVehicleCollision(ControlAffineSystem):
             for i, j in PAIRS
         ]
         return ops.minimum(ops.minimum(dists[0], dists[1]), dists[2]) - self.collision_radius
+
+    def target_and_gradient(self, x):
+        """``l = min_{i<j} ||p_i - p_j|| - R``; its gradient is that of the closest pair's distance,
+        ``+-(p_i - p_j) / ||p_i - p_j||`` on cars ``i`` and ``j`` (first pair on ties, 0 when the
+        two cars coincide)."""
+        self._check(x)
+        pos = x[:, :6].reshape(-1, 3, 2)
+        first, second = list(zip(*PAIRS))
+        rel = pos[:, first] - pos[:, second]  # [B, pair, xy]
+        dist = torch.hypot(rel[..., 0], rel[..., 1])  # [B, pair]
+        d, k = dist.min(-1)
+        rows = torch.arange(x.shape[0], device=x.device)
+        r = rel[rows, k]  # [B, xy]
+        unit = r * torch.where(d > 0, 1.0 / torch.where(d > 0, d, torch.ones_like(d)),
+                               torch.zeros_like(d)).unsqueeze(-1)
+        grad = torch.zeros_like(x).reshape(-1, 9)
+        i = torch.tensor(first, device=x.device)[k]
+        j = torch.tensor(second, device=x.device)[k]
+        for c in range(2):
+            grad[rows, 2 * i + c] = unit[:, c]
+            grad[rows, 2 * j + c] = -unit[:, c]
+        return d - self.collision_radius, grad
+
+    def target_bounds(self, x, time_left, dt):
+        """Heading-aware bounds per pair (:func:`hj_envs.bounds.straight_line_bounds` on
+        ``a = p_i - p_j`` moving along ``w = v (e(theta_i) - e(theta_j))``, both cars drifting:
+        ``c_d = 2 v``), minimised over the pairs, minus the collision radius."""
+        self._check(x)
+        v = self.velocity
+        pos = x[:, :6].reshape(-1, 3, 2)  # [B, car, xy]
+        th = x[:, 6:]
+        e = torch.stack([torch.cos(th), torch.sin(th)], dim=-1) * v  # [B, car, xy]
+        first, second = list(zip(*PAIRS))
+        a = (pos[:, first] - pos[:, second]).permute(2, 1, 0)  # [xy, pair, B]
+        w = (e[:, first] - e[:, second]).permute(2, 1, 0)
+        lower, upper = straight_line_bounds(a[0], a[1], w[0], w[1], drift_scale=2.0 * v,
+                                            omega=self.omega_max, time_left=time_left, dt=dt)
+        r = self.collision_radius
+        return lower.amin(0) - r, upper.amin(0) - r
 
     def params(self) -> dict:
         return {
