@@ -4,7 +4,8 @@ For a randomly initialised 3 x 512 SIREN (``training.random_value_function``) on
 on the 9-D multi-vehicle collision system it measures, in one process and with the same thread count:
 
 * ``fast``: :func:`safety_filter.rollout.rollout` -- value and gradient from one analytic pass under
-  ``no_grad``, decided trajectories dropped at once, nothing stored;
+  ``no_grad``, decided trajectories dropped at once (failed, or decided either way by the system's
+  heading-aware ``target_bounds``), nothing stored;
 * ``baseline``: per step ``x.requires_grad_()``, ``V = vf.value``, ``autograd.grad``, optimal control,
   Euler step, every state of every step stored; afterwards ``l`` on the stored trajectories and
   ``J = min``; no early exit (the way reference implementations are commonly written);
@@ -22,7 +23,12 @@ the same failure flags (checked). Rates are reported as *evaluated*
 state-steps per second and as *effective* state-steps per second (``B * K`` over wall time, the
 work a full rollout represents).
 
-    python benchmarks/verify_throughput.py                 # about 6 minutes on one core
+    python benchmarks/verify_throughput.py                 # about 10 minutes on one core
+
+The default 4,096 states per system keep late-rollout batches (the few undecided trajectories)
+from being dominated by per-step overhead, as they are not in a real verification (75,683 states
+in 65,536-state chunks); with ``--states 1024`` the evaluated rate falls to roughly 40-50 % of
+the matmul rate for Dubins3D, whose trajectories are decided fastest.
     python benchmarks/verify_throughput.py --states 4096 --threads 2 --clock wall --json out.json
 """
 
@@ -154,7 +160,7 @@ def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool,
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--states", type=int, default=1024, help="initial states per system")
+    ap.add_argument("--states", type=int, default=4096, help="initial states per system")
     ap.add_argument("--repeats", type=int, default=2, help="timing repeats (best is kept)")
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
                     help="time by process CPU time (robust on a shared machine; exact for one "
