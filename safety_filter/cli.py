@@ -93,8 +93,16 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
     print(f"recovered volume: uniform {res.uniform_fraction:.4f}, refined "
           f"{res.refined_fraction:.4f} of the domain ({res.volume_gain:+.1%})")
     print(res.guarantee)
+    out = res.to_dict()
+    if args.validate and any(r.certified for r in res.bins):
+        from safety_filter.validate import validate_refined  # noqa: PLC0415
+
+        report = validate_refined(vf, res, args.validate, args.seed, device=args.device,
+                                  progress=not args.quiet)
+        out["validation"] = report.to_dict()
+        print(report.summary())
     if args.out:
-        write_json_atomic(args.out, res.to_dict())
+        write_json_atomic(args.out, out)
         print(f"refined result written to {args.out}")
     return 0 if res.uniform.certified else 1
 

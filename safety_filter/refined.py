@@ -131,10 +131,13 @@ class RefinedResult:
                 f"{len(self.bins)} x {beta:g}, at most a fraction {eps:g} of the refined recovered "
                 f"set (union of the converged bins' super-delta_b sets) fails under the policy.")
 
+    def bin_region(self, b: int = 0) -> BinRegion:
+        """The :class:`BinRegion` of bin ``b`` (its ``bin_of`` gives every state's bin)."""
+        return BinRegion(self.predictor, torch.tensor(self.edges), b)
+
     def recovered_mask(self, vf, x: torch.Tensor) -> torch.Tensor:
         """``[B, n] -> [B]`` bool membership of the refined recovered set."""
-        region = BinRegion(self.predictor, torch.tensor(self.edges), 0)
-        b = region.bin_of(x)
+        b = self.bin_region().bin_of(x)
         v = _values(vf, x, vf.system.horizon)
         out = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
         for j, r in enumerate(self.bins):

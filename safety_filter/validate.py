@@ -8,6 +8,9 @@ Two independent estimates, each from its own derived seed:
 * over the whole domain: ``domain_samples`` uniform states give the fractions of the domain that are
   learned-safe (avoid: ``V(x, T) > 0``; reach: in the learned reach set ``V(x, T) <= 0``),
   recovered (``S``) and safe under the policy (the rollout does not fail).
+
+:func:`validate_refined` does the first for the refined (binned) correction's recovered set
+``union_b {x in X_b : V(x, T) > delta_b}`` and splits the failures by bin.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from safety_filter.verify import (
     sample_level_set,
 )
 
-__all__ = ["ValidationReport", "validate"]
+__all__ = ["RefinedValidationReport", "ValidationReport", "validate", "validate_refined"]
 
 
 @dataclass
@@ -133,3 +136,80 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
         recovered_failure_fraction_domain=rec_fail / max(recovered, 1) if nd else math.nan,
         seconds=time.perf_counter() - t0,
     )
+
+
+@dataclass
+class RefinedValidationReport:
+    """Figures of :func:`validate_refined`: the failure rate inside the refined recovered set."""
+
+    samples: int
+    failures: int
+    failure_rate: float
+    failure_rate_upper: float
+    alpha: float
+    bin_samples: list[int]
+    bin_failures: list[int]
+    acceptance: float
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        return (f"refined validation: {self.failures} failures in {self.samples} samples of the "
+                f"refined recovered set: rate {self.failure_rate:.3g} (upper "
+                f"{self.failure_rate_upper:.3g} at {1 - self.alpha:.0%}); failures by bin "
+                f"{self.bin_failures}")
+
+
+def validate_refined(vf, refined, n_samples: int = 1_000_000, seed: int = 0, *,
+                     rollout_config: RolloutConfig | None = None, alpha: float = 0.05,
+                     chunk: int = 100_000, device: torch.device | str = "cpu",
+                     dtype: torch.dtype = torch.float32,
+                     progress: bool = True) -> RefinedValidationReport:
+    """Failure rate of the policy on ``n_samples`` fresh uniform states of the refined recovered set.
+
+    ``refined`` is a :class:`safety_filter.refined.RefinedResult` for ``vf``; states are drawn by
+    rejection from the domain (membership by ``refined.recovered_mask``), rolled out with the
+    uniform run's rollout settings unless ``rollout_config`` is given, and counted per bin. The
+    Clopper-Pearson upper bound is at confidence ``1 - alpha``.
+    """
+    from tqdm.auto import tqdm  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    check_value_function(vf)
+    if isinstance(n_samples, bool) or int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"validate_refined: n_samples must be an integer >= 1, got {n_samples!r}")
+    if not any(r.certified for r in refined.bins):
+        raise ValueError("validate_refined: no bin converged; the refined recovered set is empty")
+    config = rollout_config or RolloutConfig(**refined.uniform.rollout)
+    system = vf.system
+    region = refined.bin_region()
+    nb = len(refined.bins)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(derive_seed(seed, 2_000_002))
+    unbounded = -math.inf if system.mode == "avoid" else math.inf
+    bin_samples, bin_failures = [0] * nb, [0] * nb
+    done, drawn, accepted = 0, 0, 0
+    bar = tqdm(total=int(n_samples), desc="validate (refined set)", disable=not progress,
+               leave=False)
+    while done < n_samples:
+        m = min(chunk, n_samples - done)
+        x, _, d, a = sample_level_set(vf, m, unbounded, gen, dtype, device,
+                                      region=lambda c: refined.recovered_mask(vf, c))
+        drawn, accepted = drawn + d, accepted + a
+        failed = rollout(vf, x, config).failed
+        b = region.bin_of(x)
+        for j in range(nb):
+            in_bin = b == j
+            bin_samples[j] += int(in_bin.sum())
+            bin_failures[j] += int((failed & in_bin).sum())
+        done += m
+        bar.update(m)
+    bar.close()
+    n, f = int(n_samples), sum(bin_failures)
+    return RefinedValidationReport(
+        samples=n, failures=f, failure_rate=f / n,
+        failure_rate_upper=clopper_pearson_upper(f, n, alpha), alpha=alpha,
+        bin_samples=bin_samples, bin_failures=bin_failures, acceptance=accepted / max(drawn, 1),
+        seconds=time.perf_counter() - t0)

@@ -91,3 +91,31 @@ def test_refined_bad_input():
         refined_verify(analytic_value_function(system), 0.02, 1e-3, bins=10, n_train=50)
     with pytest.raises(ValueError, match="target"):
         refined_verify(analytic_value_function(system), 0.02, 1e-3, target="luck")
+
+
+def test_validate_refined_measures_the_failure_rate_of_the_refined_set(refined):
+    import copy
+    import math
+
+    from safety_filter import rollout
+    from safety_filter.validate import validate_refined
+
+    truth, poor, res = refined
+    cfg = RolloutConfig(dt=0.05)
+    rep = validate_refined(poor, res, 20_000, seed=1, rollout_config=cfg, progress=False)
+    assert rep.samples == sum(rep.bin_samples) == 20_000 and rep.failures == sum(rep.bin_failures)
+    assert all(n == 0 for n, r in zip(rep.bin_samples, res.bins) if not r.certified)
+    assert rep.failure_rate <= 0.02 and rep.failure_rate_upper <= 0.03
+    assert rep.acceptance == pytest.approx(res.refined_fraction, abs=0.02)
+    # no correction at all: the "recovered" set is the whole domain, where the poor policy fails
+    # on a known fraction (brute force on independent samples)
+    loose = copy.deepcopy(res)
+    for r in loose.bins:  # every bin "converged" at delta = -inf
+        r.delta, r.status, r.converged = -math.inf, "converged", True
+    x = truth.system.sample_domain(40_000, torch.Generator().manual_seed(13))
+    frac = float(rollout(poor, x, cfg).failed.float().mean())
+    assert frac > 0.04
+    rep2 = validate_refined(poor, loose, 20_000, seed=2, rollout_config=cfg, progress=False)
+    sd = math.sqrt(frac * (1 - frac) * (1 / 20_000 + 1 / 40_000))
+    assert abs(rep2.failure_rate - frac) < 4 * sd
+    assert rep2.acceptance == pytest.approx(1.0)
