@@ -34,7 +34,7 @@ from hj_envs.integrators import INTEGRATORS, step_tensor
 
 __all__ = ["RolloutConfig", "RolloutResult", "check_dt", "rollout"]
 
-#: absolute slack on the "can no longer fail" test, for float32 rounding of the bound
+#: slack of the early-exit tests, relative to ``1 + |l|``, for float32 rounding of the bounds
 _BOUND_SLACK = 1e-5
 
 
@@ -123,10 +123,12 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
         else:
             lower, upper = system.target_bounds(x, time_left, dt)
             hit = l <= 0
+            if lower is not None or upper is not None:
+                slack = _BOUND_SLACK * (1.0 + l.abs())
             if upper is not None:  # l must reach 0 on every trajectory from here
-                hit = hit | (upper < -_BOUND_SLACK)
+                hit = hit | (upper < -slack)
             if lower is not None:  # l can no longer reach 0
-                hopeless = lower > _BOUND_SLACK
+                hopeless = lower > slack
             else:
                 hopeless = torch.zeros_like(hit)
             if avoid:
