@@ -27,8 +27,8 @@ work a full rollout represents).
 
 The default 4,096 states per system keep late-rollout batches (the few undecided trajectories)
 from being dominated by per-step overhead, as they are not in a real verification (75,683 states
-in 65,536-state chunks); with ``--states 1024`` the evaluated rate falls to roughly 40-50 % of
-the matmul rate for Dubins3D, whose trajectories are decided fastest.
+in 65,536-state chunks); with ``--states 1024`` it fell to 38 % of the matmul rate for Dubins3D,
+whose trajectories are decided fastest, and 52 % for the 9-D system (one run, one thread).
     python benchmarks/verify_throughput.py --states 4096 --threads 2 --clock wall --json out.json
 """
 
