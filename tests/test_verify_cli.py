@@ -89,9 +89,13 @@ def test_cli_refined_correction(tmp_path, capsys):
     out = tmp_path / "refined.json"
     rc = main(["verify", str(FIX / "dubins3d-avoid-gt.npz"), "--epsilon", "0.05", "--beta",
                "1e-2", "--dt", "0.05", "--refined", "3", "--refined-train", "1000", "--quiet",
-               "--dt-check-samples", "0", "--out", str(out)])
+               "--dt-check-samples", "0", "--validate", "2000", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0 and "bin 2:" in text and "recovered volume: uniform" in text
+    assert "refined validation:" in text
     raw = json.loads(out.read_text())
     assert len(raw["deltas"]) == 3 and len(raw["bins"]) == 3
     assert raw["refined_fraction"] > 0 and raw["uniform"]["certified"]
+    val = raw["validation"]
+    assert val["samples"] == 2000 == sum(val["bin_samples"])
+    assert val["failure_rate_upper"] <= 0.1  # eps = 0.05 per bin, with sampling slack
