@@ -29,13 +29,21 @@ The lower bound splits ``[0, t]`` into ``pieces`` intervals ``[s_q, s_{q+1}]`` a
 minimum over pieces bounds ``min_k ||a_k||`` from below, since the pieces cover every step time.
 The upper bound evaluates ``||a_0 + k dt w|| + c_d Phi((k + 1) dt)`` at the two steps next to the
 straight-line minimiser: some step of every trajectory is at least that close.
+
+* The ballistic bound for a point mass with bounded thrust (``p'' = c - g e_y``, ``|c| <= A``):
+  with the input held over each step, the Euler and RK4 steps give
+  ``p_k = p_0 + s v_0 - g e_y s^2 / 2 + e_k`` at ``s = k dt`` with ``|e_k| <= A s^2 / 2 + g s dt / 2``
+  (RK4 integrates the held thrust's velocity exactly up to the stage average, bounded by
+  ``A dt`` per step, and gravity exactly; Euler's double sum is ``(s^2 - s dt) / 2``). For a box
+  target ``l = max(|p_x| - W, p_y - H)`` each coordinate then lies within that radius of the
+  ballistic path; see :func:`ballistic_box_bounds`.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["heading_drift", "min_norm_on_segment", "straight_line_bounds"]
+__all__ = ["ballistic_box_bounds", "heading_drift", "min_norm_on_segment", "straight_line_bounds"]
 
 #: intervals of the piecewise lower bound (more: tighter and a little more element-wise work)
 DEFAULT_PIECES = 8
@@ -110,4 +118,46 @@ def straight_line_bounds(
         s = k.clamp(0, k_left) * dt
         u = torch.hypot(ax + s * wx, ay + s * wy) + c * heading_drift(s + dt, omega)
         upper = u if upper is None else torch.minimum(upper, u)
+    return lower, upper
+
+
+def _min_abs_linear(a: torch.Tensor, b: torch.Tensor, s0: torch.Tensor, s1: torch.Tensor
+                    ) -> torch.Tensor:
+    """``min_{s in [s0, s1]} |a + b s|`` (0 when the line crosses 0 inside the interval)."""
+    lo, hi = a + b * s0, a + b * s1
+    crosses = (lo * hi) <= 0
+    return torch.where(crosses, torch.zeros_like(lo), torch.minimum(lo.abs(), hi.abs()))
+
+
+def ballistic_box_bounds(
+    px: torch.Tensor, py: torch.Tensor, vx: torch.Tensor, vy: torch.Tensor, *,
+    thrust: float, gravity: float, half_width: float, height: float, time_left: float,
+    dt: float, pieces: int = DEFAULT_PIECES,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds on ``min_k max(|p_x| - W, p_y - H)`` over the steps ``k dt <= time_left`` of every
+    trajectory of ``p'' = c - g e_y`` with ``|c| <= thrust`` (module docstring); columns ``[B]``.
+
+    Lower: ``[0, t]`` split into ``pieces``; on ``[s_q, s_{q+1}]`` the radius is at most
+    ``r_{q+1} = A s_{q+1}^2 / 2 + g s_{q+1} dt / 2``, ``|p_x0 + v_x0 s|`` is at least its minimum over
+    the piece and the concave ``p_y0 + v_y0 s - g s^2 / 2`` at least its smaller end value.
+    Upper: the same expression with ``+ r`` at the step times nearest the piece ends.
+    """
+    t = max(float(time_left), 0.0)
+    p = max(int(pieces), 1)
+    A, g = float(thrust), float(gravity)
+    k_left = round(t / dt)
+    # piece ends snapped to whole steps (they still cover every step time in [0, t])
+    ends = sorted({round(k_left * q / p) for q in range(p + 1)})
+    times = torch.tensor([k * dt for k in ends], dtype=px.dtype, device=px.device).unsqueeze(-1)
+    radius = 0.5 * A * times * times + 0.5 * g * times * dt  # [P+1, 1]
+    cy = py + vy * times - 0.5 * g * times * times  # [P+1, B]
+    s0, s1 = times[:-1], times[1:]
+    x_near = _min_abs_linear(px, vx, s0, s1)  # [P, B]
+    y_low = torch.minimum(cy[:-1], cy[1:])
+    r1 = radius[1:]
+    piece = torch.maximum(x_near - r1 - half_width, y_low - r1 - height)
+    lower = piece.amin(0) if piece.shape[0] else \
+        torch.maximum(px.abs() - half_width, py - height)
+    cx = px + vx * times
+    upper = torch.maximum(cx.abs() + radius - half_width, cy + radius - height).amin(0)
     return lower, upper

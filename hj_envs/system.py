@@ -287,8 +287,8 @@ class ControlAffineSystem:
         Rollouts use them to stop trajectories whose outcome is decided (``lower > 0``: ``l`` never
         reaches 0; ``upper < 0``: it must). The default is the rate bound
         ``lower = l(x) - c * time_left`` with ``c = target_rate_bound`` (None when no rate is known)
-        and no upper bound; Dubins-type systems override it with heading-aware bounds
-        (:mod:`hj_envs.bounds`).
+        and no upper bound; Dubins-type systems and the rocket override it with heading-aware
+        and ballistic bounds (:mod:`hj_envs.bounds`).
         """
         if self.target_rate_bound is None:
             return None, None

@@ -14,11 +14,12 @@ step ``x_0, ..., x_K``. The trajectory's cost is ``J(x_0) = min_k l(x_k)``. A ro
 Two sound shortcuts make the failure flags cheap (``full=False``): a trajectory is finished as soon
 as its outcome is decided. With ``(b_lo, b_up) = system.target_bounds(x_k, T - k dt, dt)``, bounds
 on ``min l`` over the remaining steps of *every* admissible trajectory (the rate bound ``l - c t``
-by default; Dubins-type systems add heading-aware bounds, :mod:`hj_envs.bounds`), the target is
-surely entered when ``l(x_k) <= 0`` or ``b_up < 0`` and surely missed when ``b_lo > 0``. Avoid: the
-first is a failure, the second a success; reach: the other way round. Because the bounds hold for
-any inputs, the shortcut never changes a flag (checked against ``full=True`` in the tests). Finished
-trajectories leave the batch at once, so later steps evaluate the value network on fewer states.
+by default; Dubins-type systems add heading-aware bounds and the rocket ballistic ones,
+:mod:`hj_envs.bounds`), the target is surely entered when ``l(x_k) <= 0`` or ``b_up < 0`` and
+surely missed when ``b_lo > 0``. Avoid: the first is a failure, the second a success; reach: the
+other way round. Because the bounds hold for any inputs, the shortcut never changes a flag (checked
+against ``full=True`` in the tests). Finished trajectories leave the batch at once, so later steps
+evaluate the value network on fewer states.
 ``full=True`` runs every trajectory to the end and returns the exact ``J`` (for histograms and the
 refined correction's training data). Nothing per-step is stored.
 """

@@ -34,16 +34,19 @@ def test_min_norm_on_segment_matches_a_dense_search():
     torch.testing.assert_close(got, ref, atol=1e-7, rtol=0)
 
 
-def _controls(kind: str, K: int, B: int, m: int, omega: float, g: torch.Generator) -> torch.Tensor:
-    """``[K, B, m]`` admissible control sequences of several shapes."""
+def _controls(kind: str, K: int, B: int, system, g: torch.Generator) -> torch.Tensor:
+    """``[K, B, m]`` admissible control sequences of several shapes (vertices and interior)."""
+    lo, hi = system.control_low.double(), system.control_high.double()
+    m = lo.shape[0]
     if kind == "constant":
-        return (torch.randint(0, 3, (1, B, m), generator=g) - 1).double().expand(K, B, m) * omega
-    if kind == "bang":  # random switches, held for a random number of steps
+        pick = torch.randint(0, 3, (1, B, m), generator=g).double() / 2  # low, middle or high
+        return (lo + pick * (hi - lo)).expand(K, B, m)
+    if kind == "bang":  # random switches between vertices, held for a random number of steps
         hold = int(torch.randint(1, 8, (1,), generator=g))
-        u = (torch.randint(0, 2, (K // hold + 1, B, m), generator=g) * 2 - 1).double() * omega
-        return u.repeat_interleave(hold, 0)[:K]
+        pick = torch.randint(0, 2, (K // hold + 1, B, m), generator=g).double()
+        return (lo + pick * (hi - lo)).repeat_interleave(hold, 0)[:K]
     if kind == "uniform":
-        return (torch.rand(K, B, m, generator=g, dtype=torch.float64) * 2 - 1) * omega
+        return lo + torch.rand(K, B, m, generator=g, dtype=torch.float64) * (hi - lo)
     raise ValueError(kind)
 
 
@@ -55,8 +58,15 @@ def _true_min_l(system, x0, u, dt, method):
     return best
 
 
-def _steering_toward(system, x, omega):
-    """Greedy pursuit input: each car turns at full rate toward the closest thing it can hit."""
+def _steering_toward(system, x):
+    """Greedy pursuit input: each car turns at full rate toward the closest thing it can hit; the
+    rocket thrusts at the box vertex that accelerates it hardest toward the landing zone."""
+    if system.name == "rocket-landing":
+        d = torch.stack([-x[:, 0], 10.0 - x[:, 1]], -1)
+        c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
+        body = torch.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)  # R^T d
+        return torch.sign(body) * system.torque_max
+    omega = system.omega_max
     if system.name == "dubins3d":
         want = torch.atan2(-x[:, 1], -x[:, 0])
         err = torch.remainder(want - x[:, 2] + math.pi, 2 * math.pi) - math.pi
@@ -74,31 +84,34 @@ def _steering_toward(system, x, omega):
     return torch.stack(cols, -1)
 
 
-def _true_min_l_pursuit(system, x0, K, dt, method, omega):
+def _true_min_l_pursuit(system, x0, K, dt, method):
     x, best = x0, system.target(x0)
     for _ in range(K):
-        x = step_tensor(system, x, _steering_toward(system, x, omega), dt, method)
+        x = step_tensor(system, x, _steering_toward(system, x), dt, method)
         best = torch.minimum(best, system.target(x))
     return best
 
 
-@pytest.mark.parametrize("name", ["dubins3d-avoid", "multi-vehicle-collision"])
+@pytest.mark.parametrize("name", ["dubins3d-avoid", "multi-vehicle-collision", "rocket-landing"])
 @pytest.mark.parametrize("method", ["euler", "rk4"])
 def test_bounds_hold_on_every_trajectory(name, method):
     system = make_system(name)
-    omega = system.omega_max
     g = torch.Generator().manual_seed(1)
     B = 1500
     x0 = system.sample_domain(B, g).double()
+    if name == "rocket-landing":  # start near the zone, where reaching it is decided late
+        x0[:, :2] = x0[:, :2] * torch.tensor([0.4, 0.4], dtype=torch.float64)
+        x0[:, 1] += 10.0
+        x0[:, 3:5] *= 0.3
     n_decided_low = n_decided_up = 0
-    for dt, time_left in ((0.05, 1.0), (0.0025, 0.1), (0.02, 0.4), (0.1, 0.0)):
+    for dt, time_left in ((0.05, 1.0), (0.0025, 0.1), (0.02, 0.4), (0.1, 0.0), (0.01, 0.3)):
         K = round(time_left / dt)
         lower, upper = system.target_bounds(x0, time_left, dt)
         l0 = system.target(x0)
         assert torch.all(lower <= l0 + 1e-12) and torch.all(upper >= lower)
-        runs = [_true_min_l_pursuit(system, x0, K, dt, method, omega)]
+        runs = [_true_min_l_pursuit(system, x0, K, dt, method)]
         for kind in ("constant", "bang", "uniform"):
-            u = _controls(kind, K, B, system.control_dim, omega, g)
+            u = _controls(kind, K, B, system, g)
             runs.append(_true_min_l(system, x0, u, dt, method))
         for J in runs:
             assert torch.all(lower <= J + 1e-9), float((lower - J).max())

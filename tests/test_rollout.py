@@ -96,11 +96,11 @@ def test_bad_rollout_settings():
         rollout(nan_vf, torch.full((4, 2), 0.5), RolloutConfig(dt=0.1))
 
 
-@pytest.mark.parametrize("name", ["multi-vehicle-collision", "dubins3d-reach"])
+@pytest.mark.parametrize("name", ["multi-vehicle-collision", "dubins3d-reach", "rocket-landing"])
 @pytest.mark.parametrize("method", ["euler", "rk4"])
-def test_heading_shortcuts_keep_verdicts_of_a_network_policy(name, method):
-    """Under a (random) network policy the heading-aware early exits change no flag and save work
-    against the rate bound alone."""
+def test_system_bounds_keep_verdicts_of_a_network_policy(name, method):
+    """Under a (random) network policy the systems' early-exit bounds (heading-aware, ballistic)
+    change no flag and save work against the rate bound alone (none for the rocket)."""
     from hj_envs.system import ControlAffineSystem
     from training import random_value_function
 

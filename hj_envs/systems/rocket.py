@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from hj_envs.bounds import ballistic_box_bounds
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
@@ -55,6 +56,15 @@ class RocketLanding(ControlAffineSystem):
 
     def target_columns(self, s, ops):
         return ops.maximum(ops.abs(s[0]) - self.zone_half_width, s[1] - self.zone_height)
+
+    def target_bounds(self, x, time_left, dt):
+        """Ballistic bounds (:func:`hj_envs.bounds.ballistic_box_bounds`): the thrust
+        ``R(theta) (tau1, tau2)`` has norm at most ``sqrt(2) torque_max`` whatever the heading."""
+        self._check(x)
+        return ballistic_box_bounds(
+            x[:, 0], x[:, 1], x[:, 3], x[:, 4], thrust=math.sqrt(2.0) * self.torque_max,
+            gravity=self.gravity, half_width=self.zone_half_width, height=self.zone_height,
+            time_left=time_left, dt=dt)
 
     def params(self) -> dict:
         return {
