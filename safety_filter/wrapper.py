@@ -2,18 +2,32 @@
 
 Given a verified level ``delta`` (the certificate), the agent's action is applied while the state
 stays well inside the recovered set, and replaced by the value function's optimal safe control
-``u*(x, grad V(x, tau))`` when it would not:
+when it would not:
 
-* avoid: the recovered safe set is ``{x : V(x, T) > delta}``. The agent's action ``a`` is kept if
-  the state it leads to after one env step, ``x'``, has ``V(x', T) > delta + margin``
-  (one-step look-ahead with the env's own integrator); otherwise the safe control is applied.
+* avoid: the recovered safe set is ``S = {x : V(x, T) > delta}``. The agent's action ``a`` is kept
+  if the state it leads to after one env step, ``x'``, has ``V(x', T) > delta + margin``
+  (one-step look-ahead with the env's own integrator). Otherwise the filter runs the *backup plan*
+  that the certificate verified: the time-varying policy ``u*(x, grad V(x, T - s))``, ``s`` the time
+  since this run of interventions began, from the last state that passed the check (a member of
+  ``S``). The plan is dropped, and the agent resumes, as soon as its action passes again.
 * reach: the recovered reach set is ``{x : V(x, tau) < delta}`` with ``tau`` the time left to the
-  task's deadline; the agent's action is kept if ``V(x', tau - dt) < delta - margin``.
+  task's deadline; the agent's action is kept if ``V(x', tau - dt) < delta - margin``, otherwise
+  ``u*(x, grad V(x, tau))`` is applied (already the verified time-varying policy).
 
-Inside the certified set the safe control keeps the state there (with the certificate's
-probability); the margin absorbs the look-ahead's discretisation. ``info`` gains
-``filter_active`` (bool), ``agent_action`` and ``lookahead_value`` (``V`` at the state the agent's
-action leads to: the new state itself whenever the filter let the action pass).
+Why a backup plan and not ``u*(x, grad V(x, T))`` at every step: the certificate covers
+trajectories of the time-varying policy over one horizon from states of ``S``. With a horizon too
+short for the tube to converge (``dV/dtau != 0`` at ``T``), ``S`` is not invariant under the
+stationary policy; for the shipped 9-D model it leads a state of ``S`` into a collision in 0.9 s
+that the time-varying policy avoids (``tests/test_safety_filter_wrapper.py``). What the filter
+then guarantees (with the certificate's probability, up to the env's step being coarser than the
+verification's) is that no collision happens within ``T`` of the last state that passed the check;
+if a plan runs its full horizon without the agent's action passing, ``tau`` stays at 0 (the
+policy of ``l`` itself) and ``info["backup_tau"] == 0`` reports that the guarantee has expired.
+
+The margin absorbs the look-ahead's discretisation. ``info`` gains ``filter_active`` (bool),
+``agent_action``, ``lookahead_value`` (``V`` at the state the agent's action leads to: the new state
+itself whenever the filter let the action pass) and ``backup_tau`` (the ``tau`` of the safe control
+applied, None when the agent's action passed).
 """
 
 from __future__ import annotations
@@ -97,6 +111,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         self._h, self._substeps = base.task.dt / base.substeps, base.substeps
         self.interventions = 0
         self.steps = 0
+        self._backup_elapsed: float | None = None  # time into the current backup plan (avoid)
 
     # ------------------------------------------------------------------ value queries
     def _tau(self, after_step: bool) -> float:
@@ -121,18 +136,31 @@ class SafetyFilterWrapper(gym.Wrapper):
             return value > self.delta + self.margin
         return value < self.delta - self.margin
 
-    def safe_action(self, state: np.ndarray | None = None) -> np.ndarray:
-        """The optimal safe control at ``state`` (default: the env's), as an action in [-1, 1]."""
+    def _backup_tau(self) -> float:
+        """``tau`` of the safe control now: the backup plan's time left (avoid), the task's (reach)."""
+        if self.system.mode == "avoid":
+            elapsed = self._backup_elapsed or 0.0
+            return max(self.system.horizon - elapsed, 0.0)
+        return self._tau(False)
+
+    def safe_action(self, state: np.ndarray | None = None, tau: float | None = None) -> np.ndarray:
+        """The optimal safe control ``u*(x, grad V(x, tau))`` at ``state`` (default: the env's), as
+        an action in [-1, 1]; ``tau`` defaults to the current backup plan's (module docstring)."""
         base = self.env.unwrapped
         s = base.state if state is None else np.asarray(state, dtype=np.float64)
         x = torch.tensor(s[None], dtype=torch.float32)
+        tau = self._backup_tau() if tau is None else float(tau)
         with torch.no_grad():
-            _, grad = self.value_function.value_and_gradient(x, self._tau(False))
+            _, grad = self.value_function.value_and_gradient(x, tau)
         u = self.system.optimal_control(x, grad)[0].double().numpy()
         lo, hi = (np.asarray(b) for b in self.system.control_set.bounds)
         return np.clip(2.0 * (u - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
 
     # ------------------------------------------------------------------ gymnasium API
+    def reset(self, **kwargs):
+        self._backup_elapsed = None
+        return self.env.reset(**kwargs)
+
     def step(self, action):
         base = self.env.unwrapped
         s = base.state.tolist()
@@ -140,10 +168,19 @@ class SafetyFilterWrapper(gym.Wrapper):
         nxt = self._lookahead(s, base.control_of(agent_action))
         value = self._value(nxt, self._tau(True))
         active = not self._passes(value)
-        applied = self.safe_action() if active else agent_action
+        backup_tau = None
+        if active:
+            if self._backup_elapsed is None:
+                self._backup_elapsed = 0.0  # a new plan from the last state that passed
+            backup_tau = self._backup_tau()
+            applied = self.safe_action(tau=backup_tau)
+            self._backup_elapsed += base.task.dt
+        else:
+            self._backup_elapsed = None
+            applied = agent_action
         obs, reward, terminated, truncated, info = self.env.step(applied)
         self.steps += 1
         self.interventions += int(active)
         info = dict(info, filter_active=active, agent_action=agent_action,
-                    lookahead_value=value)
+                    lookahead_value=value, backup_tau=backup_tau)
         return obs, reward, terminated, truncated, info

@@ -173,3 +173,77 @@ def test_filter_on_dubins3d_ground_truth_stops_every_collision():
     filtered = run_episodes(filtered_env, policy, 6).summary()
     assert filtered["failure_rate"] == 0.0 and filtered["success_rate"] == 1.0
     assert 0.0 < filtered["intervention_rate"] < 0.5
+
+
+def test_avoid_filter_runs_the_verified_time_varying_backup_plan():
+    """While interventions last, the safe control is u*(x, grad V(x, T - s)) with s the time since
+    they began (the policy the certificate verified); an accepted agent action ends the plan."""
+    from hj_envs.value import AnalyticValueFunction
+
+    env, system = avoid_env()
+    # gradient direction (cos tau, sin tau): the avoid-optimal unit-ball control rotates with tau
+    vf = AnalyticValueFunction(
+        system, lambda x, tau: x[:, 0] * torch.cos(tau) + x[:, 1] * torch.sin(tau) + 50.0,
+        name="rotating")
+    dt, T = env.task.dt, system.horizon
+    # level 100: no action ever passes, so the plan runs to its end and then stays at tau = 0
+    filtered = SafetyFilterWrapper(env, vf, 100.0)
+    filtered.reset(seed=0)
+    taus = []
+    for _ in range(25):
+        state = filtered.env.unwrapped.state.copy()
+        _, _, term, trunc, info = filtered.step(np.zeros(2, dtype=np.float32))
+        tau = info["backup_tau"]
+        taus.append(tau)
+        assert info["filter_active"]
+        # the env moved along the applied action (cos tau, sin tau) for one step
+        moved = (filtered.env.unwrapped.state - state) / dt
+        np.testing.assert_allclose(moved, [math.cos(tau), math.sin(tau)], atol=1e-5)
+        if term or trunc:
+            break
+    expect = [max(T - k * dt, 0.0) for k in range(len(taus))]
+    np.testing.assert_allclose(taus, expect, atol=1e-9)
+    assert taus[-1] == 0.0  # a plan that ran its whole horizon reports the expired guarantee
+    # level -100: every action passes and no plan is ever started
+    filtered = SafetyFilterWrapper(env, vf, -100.0)
+    filtered.reset(seed=0)
+    _, _, _, _, info = filtered.step(np.zeros(2, dtype=np.float32))
+    assert not info["filter_active"] and info["backup_tau"] is None
+
+
+def test_backup_plan_saves_a_state_the_stationary_policy_loses(monkeypatch):
+    """Regression: with a 9-D model whose tube has not converged at T, the stationary policy
+    u*(x, grad V(x, T)) drives the greedy demo agent (seed 18) from the certified set into a
+    collision; the verified time-varying backup plan does not."""
+    from pathlib import Path
+
+    import gymnasium as gym
+
+    from safety_filter.demo import pursuit_policy, run_episodes
+    from training import load_value_function
+
+    fix = Path(__file__).parent / "fixtures"
+    vf = load_value_function(fix / "multi-vehicle-3x128.json")
+    cert = fix / "multi-vehicle-3x128.cert.json"
+
+    def episode():
+        env = SafetyFilterWrapper(gym.make("hj_envs/MultiVehicleCollision-v0"), vf, cert,
+                                  margin=0.02)
+        return run_episodes(env, pursuit_policy(env), episodes=1, seed=18)
+
+    assert episode().failures == 0
+    monkeypatch.setattr(SafetyFilterWrapper, "_backup_tau", lambda self: self.system.horizon)
+    assert episode().failures == 1  # the old, stationary rule
+
+
+def test_shipped_multi_vehicle_filter_stops_every_collision_of_the_demo_agent():
+    """The shipped 9-D model and certificate: the greedy agent of ``hjr demo`` never collides."""
+    import gymnasium as gym
+
+    from safety_filter.demo import pursuit_policy, run_episodes
+    from safety_filter.pretrained import load_verified
+
+    vf, cert = load_verified("multi-vehicle-collision")
+    env = SafetyFilterWrapper(gym.make("hj_envs/MultiVehicleCollision-v0"), vf, cert, margin=0.02)
+    stats = run_episodes(env, pursuit_policy(env), episodes=20, seed=0)
+    assert stats.failures == 0 and stats.summary()["episodes"] == 20
