@@ -8,6 +8,7 @@
 """
 
 from safety_filter.certificate import SCHEMA_VERSION, load_certificate
+from safety_filter.episodes import EpisodeCertificate, certify_episodes
 from safety_filter.refined import RefinedResult, refined_verify
 from safety_filter.rollout import RolloutConfig, RolloutResult, check_dt, rollout
 from safety_filter.scenario import (
@@ -21,8 +22,9 @@ from safety_filter.verify import EmptyLevelSetError, VerificationResult, verify
 from safety_filter.wrapper import SafetyFilterWrapper, delta_from_certificate
 
 __all__ = [
-    "SCHEMA_VERSION", "EmptyLevelSetError", "RefinedResult", "RolloutConfig", "RolloutResult",
-    "SafetyFilterWrapper", "ValidationReport", "VerificationResult", "check_dt", "clopper_pearson_upper",
-    "exact_sample_count", "load_certificate", "paper_sample_count", "refined_verify", "rollout",
-    "delta_from_certificate", "sample_count", "validate", "verify",
+    "SCHEMA_VERSION", "EmptyLevelSetError", "EpisodeCertificate", "RefinedResult",
+    "RolloutConfig", "RolloutResult", "SafetyFilterWrapper", "ValidationReport",
+    "VerificationResult", "certify_episodes", "check_dt", "clopper_pearson_upper",
+    "delta_from_certificate", "exact_sample_count", "load_certificate", "paper_sample_count",
+    "refined_verify", "rollout", "sample_count", "validate", "verify",
 ]

@@ -112,9 +112,13 @@ def _plot(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) ->
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    import torch
+
     from safety_filter.pretrained import load_verified
     from safety_filter.wrapper import SafetyFilterWrapper
 
+    # single-state value queries: a thread pool only adds contention (it stalls on a busy core)
+    torch.set_num_threads(1)
     vf, certificate = load_verified(args.model)
     env_id = ENV_PRESETS[args.model][2]
     raw_env = gym.make(env_id)
@@ -133,6 +137,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.out:
         _plot(raw_env.unwrapped.system, raw, filtered, raw_env.unwrapped.task.goals(), args.out)
         print(f"paths saved to {args.out}")
+    if args.certify_episodes:
+        from safety_filter.episodes import certify_episodes
+
+        cert = certify_episodes(safe_env, policy, args.certify_episodes, args.beta,
+                                seed=args.seed + 1_000_000)
+        print(f"episode certificate (filtered agent, fresh seeds): {cert.guarantee} "
+              f"{'Certified' if cert.certified else 'NOT certified'} at epsilon = "
+              f"{args.certify_episodes:g}.")
     return 0
 
 
@@ -146,4 +158,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
     p.add_argument("--out", default="demo.png", help="PNG of the paths ('' for none)")
+    p.add_argument("--certify-episodes", type=float, default=0.0, metavar="EPSILON",
+                   help="also bound the filtered agent's episode failure probability by "
+                        "EPSILON (safety_filter.episodes; N = ln(beta) / ln(1 - EPSILON) episodes)")
+    p.add_argument("--beta", type=float, default=1e-6,
+                   help="confidence parameter of --certify-episodes")
     p.set_defaults(func=_cmd_demo)

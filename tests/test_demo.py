@@ -41,3 +41,13 @@ def test_hjr_list_json(capsys):
                                             "multi-vehicle-collision", "rocket-landing"}
     assert next(r for r in rows if r["system"] == "dubins3d-avoid")["env_id"] == \
         "hj_envs/Dubins3DAvoid-v0"
+
+
+def test_hjr_demo_certifies_the_filtered_agent_per_episode(capsys):
+    assert main(["demo", "--episodes", "1", "--out", "", "--certify-episodes", "0.2",
+                 "--beta", "0.01"]) == 0
+    text = capsys.readouterr().out
+    line = next(s for s in text.splitlines() if s.startswith("episode certificate"))
+    # N = ceil(ln 0.01 / ln 0.8) = 21 episodes, none fails: bound 1 - 0.01^(1/21) = 0.197
+    assert "0 failures in 21 episodes" in line and "at most 0.197" in line
+    assert "Certified at epsilon = 0.2" in line
