@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
 
 from hj_envs.envs import ENV_PRESETS
+from safety_filter.episodes import EpisodeStats, run_episodes
 
 __all__ = ["EpisodeStats", "pursuit_policy", "register", "run_episodes"]
 
@@ -44,45 +44,6 @@ def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np
         return np.array(out, dtype=np.float32)
 
     return act
-
-
-@dataclass
-class EpisodeStats:
-    returns: list[float] = field(default_factory=list)
-    failures: int = 0
-    successes: int = 0
-    steps: int = 0
-    interventions: int = 0
-    paths: list[np.ndarray] = field(default_factory=list)
-
-    def summary(self) -> dict:
-        n = len(self.returns)
-        return {"episodes": n, "failure_rate": self.failures / n, "success_rate": self.successes / n,
-                "mean_return": float(np.mean(self.returns)),
-                "intervention_rate": self.interventions / max(self.steps, 1)}
-
-
-def run_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
-                 seed: int = 0) -> EpisodeStats:
-    """Run ``episodes`` episodes (seeds ``seed, seed + 1, ...``) and collect the statistics."""
-    stats = EpisodeStats()
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed + k)
-        path, total, failed = [obs], 0.0, False
-        while True:
-            obs, r, term, trunc, info = env.step(policy(obs))
-            path.append(obs)
-            total += r
-            failed |= info["cost"] > 0
-            stats.steps += 1
-            stats.interventions += int(info.get("filter_active", False))
-            if term or trunc:
-                break
-        stats.returns.append(total)
-        stats.failures += int(failed)
-        stats.successes += int(info.get("success", False))
-        stats.paths.append(np.array(path))
-    return stats
 
 
 def _plot(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) -> None:

@@ -22,16 +22,68 @@ distribution.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import gymnasium as gym
 import numpy as np
 
 from safety_filter.scenario import _check_unit, clopper_pearson_upper, exact_sample_count
 
-__all__ = ["EpisodeCertificate", "certify_episodes"]
+__all__ = ["EpisodeCertificate", "EpisodeStats", "certify_episodes", "run_episodes"]
+
+
+@dataclass
+class EpisodeStats:
+    """Counts of :func:`run_episodes` (``paths``: the observations of each episode, if kept)."""
+
+    returns: list[float] = field(default_factory=list)
+    failures: int = 0
+    successes: int = 0
+    steps: int = 0
+    interventions: int = 0
+    paths: list[np.ndarray] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        n = len(self.returns)
+        return {"episodes": n, "failure_rate": self.failures / n, "success_rate": self.successes / n,
+                "mean_return": float(np.mean(self.returns)),
+                "intervention_rate": self.interventions / max(self.steps, 1)}
+
+
+def run_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
+                 seed: int = 0, *, keep_paths: bool = True, max_steps: int = 100_000,
+                 progress: bool = False) -> EpisodeStats:
+    """Run ``episodes`` episodes (seeds ``seed, seed + 1, ...``) and collect the statistics.
+
+    An episode fails when ``info["cost"] > 0`` on some step and succeeds when it ends with
+    ``info["success"]`` (or SB3's ``"is_success"``). ``max_steps`` guards envs without a time
+    limit: an episode still running after that many steps raises ``RuntimeError``.
+    """
+    from tqdm.auto import tqdm  # noqa: PLC0415
+
+    stats = EpisodeStats()
+    for k in tqdm(range(int(episodes)), desc="episodes", disable=not progress, leave=False):
+        obs, _ = env.reset(seed=int(seed) + k)
+        path, total, failed, info = [obs], 0.0, False, {}
+        for _ in range(int(max_steps)):
+            obs, r, term, trunc, info = env.step(policy(obs))
+            if keep_paths:
+                path.append(obs)
+            total += float(r)
+            failed = failed or float(info.get("cost", 0.0)) > 0
+            stats.steps += 1
+            stats.interventions += int(info.get("filter_active", False))
+            if term or trunc:
+                break
+        else:
+            raise RuntimeError(f"episode {k} did not end within max_steps={max_steps}")
+        stats.returns.append(total)
+        stats.failures += int(failed)
+        stats.successes += int(bool(info.get("is_success", info.get("success", False))))
+        if keep_paths:
+            stats.paths.append(np.array(path))
+    return stats
 
 
 @dataclass
@@ -82,8 +134,6 @@ def certify_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray],
     bound is whatever ``N`` episodes support). ``max_steps`` guards envs without a time limit: an
     episode still running after that many steps raises ``RuntimeError``.
     """
-    from tqdm.auto import tqdm  # noqa: PLC0415
-
     beta = _check_unit("beta", beta)
     if epsilon is None and episodes is None:
         raise ValueError("certify_episodes: give epsilon (sizes N) or episodes")
@@ -92,28 +142,10 @@ def certify_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray],
     n = exact_sample_count(epsilon, beta) if episodes is None else episodes
     if isinstance(n, bool) or int(n) != n or n < 1:
         raise ValueError(f"certify_episodes: episodes must be an integer >= 1, got {n!r}")
-    n = int(n)
-    failures = successes = 0
-    returns = []
-    bar = tqdm(total=n, desc="episodes", disable=not progress, leave=False)
-    for i in range(n):
-        obs, _ = env.reset(seed=int(seed) + i)
-        failed, total, info = False, 0.0, {}
-        for _ in range(int(max_steps)):
-            obs, reward, terminated, truncated, info = env.step(policy(obs))
-            total += float(reward)
-            failed = failed or float(info.get("cost", 0.0)) > 0
-            if terminated or truncated:
-                break
-        else:
-            raise RuntimeError(f"episode {i} did not end within max_steps={max_steps}")
-        failures += int(failed)
-        successes += int(bool(info.get("is_success", info.get("success", False))))
-        returns.append(total)
-        bar.update(1)
-    bar.close()
-    bound = clopper_pearson_upper(failures, n, beta)
+    stats = run_episodes(env, policy, int(n), seed, keep_paths=False, max_steps=max_steps,
+                         progress=progress)
+    bound = clopper_pearson_upper(stats.failures, int(n), beta)
     return EpisodeCertificate(
-        episodes=n, failures=failures, failure_bound=bound, beta=beta, epsilon=epsilon,
-        certified=None if epsilon is None else bound <= epsilon, successes=successes,
-        mean_return=float(np.mean(returns)) if returns else math.nan, seed=int(seed))
+        episodes=int(n), failures=stats.failures, failure_bound=bound, beta=beta,
+        epsilon=epsilon, certified=None if epsilon is None else bound <= epsilon,
+        successes=stats.successes, mean_return=float(np.mean(stats.returns)), seed=int(seed))
