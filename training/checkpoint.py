@@ -23,8 +23,8 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
-from hj_envs.fileio import read_verified
-from training.io import atomic_write_bytes, atomic_write_json, package_version
+from hj_envs.fileio import atomic_write_bytes, atomic_write_json, read_verified
+from training.io import package_version
 
 __all__ = ["STATE_SCHEMA", "TrainState", "load_train_state", "save_train_state"]
 

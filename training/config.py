@@ -184,12 +184,9 @@ def preset(system: Any, name: str, **overrides: Any) -> TrainConfig:
 
 
 def _registry_key(system: Any) -> str:
-    try:
-        from hj_envs.systems import registry_name
+    from hj_envs.systems import registry_name
 
-        return registry_name(system) or "*"
-    except ImportError:
-        return "*"
+    return registry_name(system) or "*"
 
 
 # --------------------------------------------------------------------------- CLI

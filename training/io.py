@@ -23,25 +23,21 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
-from hj_envs.fileio import atomic_write_bytes, atomic_write_json, read_verified, sha256_file
-from hj_envs.system import ControlAffineSystem
+import hj_envs
+from hj_envs.fileio import atomic_write_bytes, atomic_write_json, read_verified
+from hj_envs.system import ControlAffineSystem, canonical
 from training.networks import Siren
 from training.value_function import InputEncoding, NeuralValueFunction
 
-__all__ = ["MODEL_SCHEMA", "atomic_write_bytes", "atomic_write_json", "load_value_function",
-           "resolve_model_json", "save_value_function", "sha256_file"]
+__all__ = ["MODEL_SCHEMA", "load_value_function", "resolve_model_json", "save_value_function",
+           "spec_equal"]
 
 MODEL_SCHEMA = "hj-envs/neural-value-function"
 SCHEMA_VERSION = 1
 
 
 def package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("hj-envs")
-    except Exception:  # noqa: BLE001 - not installed as a distribution
-        return "unknown"
+    return hj_envs.__version__
 
 
 def save_value_function(
@@ -109,7 +105,7 @@ def _resolve_system(meta: dict, where: Path, system: ControlAffineSystem | str |
         if not isinstance(system, ControlAffineSystem):
             raise TypeError(f"system must be a ControlAffineSystem or registry name, got "
                             f"{type(system).__name__}")
-        if not _spec_equal(system.spec(), spec):
+        if not spec_equal(system.spec(), spec):
             raise ValueError(
                 f"{where}: checkpoint is for system {spec.get('name')!r} ({spec.get('mode')}) "
                 f"with params {spec.get('params')}, but the caller named {system.name!r} "
@@ -122,9 +118,8 @@ def _resolve_system(meta: dict, where: Path, system: ControlAffineSystem | str |
                          "(a user-defined system object)") from None
 
 
-def _spec_equal(a: dict, b: dict) -> bool:
-    from hj_envs.system import canonical
-
+def spec_equal(a: dict, b: dict) -> bool:
+    """Whether two system specs describe the same system (:func:`hj_envs.system.canonical`)."""
     return canonical(a) == canonical(b)
 
 

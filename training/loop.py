@@ -30,10 +30,11 @@ from pathlib import Path
 
 import torch
 
+from hj_envs.fileio import atomic_write_json
 from hj_envs.system import ControlAffineSystem
 from training.checkpoint import TrainState, load_train_state, save_train_state
 from training.config import TrainConfig
-from training.io import atomic_write_json, save_value_function
+from training.io import save_value_function, spec_equal
 from training.losses import boundary_loss, pde_loss
 from training.networks import Siren
 from training.sampling import Sampler
@@ -190,9 +191,8 @@ def train(
                     if meta["config"].get(k) != v}
             raise ValueError(f"{out}: cannot resume with a different config (checkpoint vs now: "
                              f"{diff})")
-        from training.io import _spec_equal
 
-        if not _spec_equal(meta["system"], spec):
+        if not spec_equal(meta["system"], spec):
             raise ValueError(f"{out}: checkpoint is for system {meta['system']}, not {spec}")
         vf.net.load_state_dict(state.model)
         optim.load_state_dict(state.optim)

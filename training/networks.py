@@ -144,13 +144,13 @@ class Siren(nn.Module):
         """
         h = e
         derivs: list[torch.Tensor] = []
-        for ws, b in self._scaled_weights():
+        scaled = self._scaled_weights()
+        for ws, b in scaled:
             z = torch.addmm(b, h, ws.t())
             derivs.append(torch.cos(z))
             h = z.sin_()
         y = torch.addmm(self.out.bias, h, self.out.weight.t()).squeeze(-1)
         g = derivs[-1].mul_(self.out.weight[0])
-        scaled = self._scaled_weights()
         for k in range(len(self.layers) - 1, 0, -1):
             g = torch.mm(g, scaled[k][0]).mul_(derivs[k - 1])
         return y, torch.mm(g, scaled[0][0])

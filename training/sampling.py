@@ -79,9 +79,7 @@ def kink_states(system: ControlAffineSystem, k: int, h: float, generator: torch.
     where ``l`` is not differentiable within the stencil (e.g. the apex of ``||p|| - R``).
     """
     cand = system.sample_domain(oversample * k, generator)
-    with torch.enable_grad():
-        xg = cand.clone().requires_grad_(True)
-        (gl,) = torch.autograd.grad(system.target(xg).sum(), xg)
+    _, gl = system.target_and_gradient(cand)
     cols = []
     for i in range(system.state_dim):
         step = h * (system.domain_high[i] - system.domain_low[i]) / 2

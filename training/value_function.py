@@ -197,7 +197,6 @@ class NeuralValueFunction(ValueFunction):
             else:
                 self._cols.append(("periodic", feat, 0.0, 2 * math.pi / enc.periods[i], False))
                 feat += 2
-        self._wrap_any = any(enc.wrap)
         self._lo, self._hi = sysm.domain_low, sysm.domain_high
 
     @property
