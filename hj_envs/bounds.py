@@ -43,7 +43,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["ballistic_box_bounds", "heading_drift", "min_norm_on_segment", "straight_line_bounds"]
+__all__ = ["ballistic_box_bounds", "heading_drift", "inverse_or_zero", "min_norm_on_segment",
+           "straight_line_bounds"]
 
 #: intervals of the piecewise lower bound (more: tighter and a little more element-wise work)
 DEFAULT_PIECES = 8
@@ -62,8 +63,14 @@ def heading_drift(t, omega: float):
     return 0.5 * omega * q * q + 2.0 * max(float(t) - knee, 0.0)
 
 
+def inverse_or_zero(d: torch.Tensor) -> torch.Tensor:
+    """``1 / d`` where ``d > 0``, else 0 (no inf or NaN, also in gradients)."""
+    pos = d > 0
+    return torch.where(pos, 1.0 / torch.where(pos, d, torch.ones_like(d)), torch.zeros_like(d))
+
+
 def min_norm_on_segment(ax: torch.Tensor, ay: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor,
-                        t: float | torch.Tensor) -> torch.Tensor:
+                        t: float) -> torch.Tensor:
     """``min_{s in [0, t]} ||a + s w||`` for 2-vectors given by broadcastable columns.
 
     The minimiser of the convex quadratic ``||a + s w||^2`` is ``s* = -<a, w> / ||w||^2`` clamped to
@@ -73,13 +80,8 @@ def min_norm_on_segment(ax: torch.Tensor, ay: torch.Tensor, wx: torch.Tensor, wy
     return torch.hypot(ax + s * wx, ay + s * wy)
 
 
-def _clamped_minimiser(ax, ay, wx, wy, t):
-    ww = wx * wx + wy * wy
-    pos = ww > 0
-    s = torch.where(pos, -(ax * wx + ay * wy) / torch.where(pos, ww, torch.ones_like(ww)),
-                    torch.zeros_like(ww))
-    if isinstance(t, torch.Tensor):
-        return torch.minimum(s.clamp_min(0.0), t)
+def _clamped_minimiser(ax, ay, wx, wy, t: float):
+    s = -(ax * wx + ay * wy) * inverse_or_zero(wx * wx + wy * wy)
     return s.clamp(0.0, max(float(t), 0.0))
 
 
@@ -106,8 +108,7 @@ def straight_line_bounds(
     starts = torch.arange(p, dtype=ax.dtype, device=ax.device) * h
     shape = (p,) + (1,) * max(ax.dim(), wx.dim())
     starts = starts.reshape(shape)
-    drift = torch.tensor([c * heading_drift((q + 1) * h + dt, omega) for q in range(p)],
-                         dtype=ax.dtype, device=ax.device).reshape(shape)
+    drift = c * heading_drift(starts + (h + dt), omega)
     near = min_norm_on_segment(ax + starts * wx, ay + starts * wy, wx, wy, h) - drift
     lower = torch.maximum(rate, near.amin(0))
     # upper bound at the steps next to the straight-line minimiser

@@ -122,18 +122,6 @@ class GridValueFunction(ValueFunction):
         """Node coordinates per dim (float64)."""
         return [lo + h * np.arange(N) for lo, h, N in zip(self.low, self.spacings, self.shape)]
 
-    def slice_at(self, tau: float) -> np.ndarray:
-        """Values on the grid at ``tau`` (linear in tau between slices): ``[N_1, ..., N_n]``."""
-        k, w = self._tau_weights_np(float(tau))
-        return (1 - w) * self.values[k] + w * self.values[min(k + 1, len(self.taus) - 1)]
-
-    def _tau_weights_np(self, tau: float) -> tuple[int, float]:
-        t = float(np.clip(tau, self.taus[0], self.taus[-1]))
-        if len(self.taus) == 1:
-            return 0, 0.0
-        k = int(np.clip(np.searchsorted(self.taus, t, side="right") - 1, 0, len(self.taus) - 2))
-        return k, (t - self.taus[k]) / (self.taus[k + 1] - self.taus[k])
-
     def _tensors(self, device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         key = (str(device), dtype)
         if key not in self._cache:

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from hj_envs.bounds import straight_line_bounds
+from hj_envs.bounds import inverse_or_zero, straight_line_bounds
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
@@ -57,7 +57,7 @@ class Dubins3D(ControlAffineSystem):
         """``l = ||p|| - R`` and ``dl/dx = (p / ||p||, 0)`` (0 at the centre, a subgradient)."""
         self._check(x)
         r = torch.hypot(x[:, 0], x[:, 1])
-        inv = torch.where(r > 0, 1.0 / torch.where(r > 0, r, torch.ones_like(r)), torch.zeros_like(r))
+        inv = inverse_or_zero(r)
         grad = torch.zeros_like(x)
         grad[:, 0] = x[:, 0] * inv
         grad[:, 1] = x[:, 1] * inv

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from hj_envs.bounds import straight_line_bounds
+from hj_envs.bounds import inverse_or_zero, straight_line_bounds
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
@@ -77,9 +77,8 @@ class MultiVehicleCollision(ControlAffineSystem):
         d, k = dist.min(-1)
         rows = torch.arange(x.shape[0], device=x.device)
         r = rel[rows, k]  # [B, xy]
-        unit = r * torch.where(d > 0, 1.0 / torch.where(d > 0, d, torch.ones_like(d)),
-                               torch.zeros_like(d)).unsqueeze(-1)
-        grad = torch.zeros_like(x).reshape(-1, 9)
+        unit = r * inverse_or_zero(d).unsqueeze(-1)
+        grad = torch.zeros_like(x)
         i = torch.tensor(first, device=x.device)[k]
         j = torch.tensor(second, device=x.device)[k]
         for c in range(2):
