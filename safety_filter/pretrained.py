@@ -7,7 +7,6 @@ certificate issued for exactly those weights (``safety_filter/certificates/<name
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -39,5 +38,5 @@ def load_verified(name: str, device: torch.device | str = "cpu"):
         raise ValueError(f"no shipped verified model {name!r}; shipped: {names}")
     vf = load_pretrained(name, device=device)
     path = certificate_path(name)
-    load_certificate(path, vf)  # validates the schema and the binding
-    return vf, json.loads(path.read_text())
+    # one read: load_certificate validates the schema and the binding
+    return vf, load_certificate(path, vf).to_dict()

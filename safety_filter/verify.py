@@ -143,10 +143,10 @@ def sample_level_set(vf, n: int, level: float, generator: torch.Generator,
         m = int(min(max_batch, max(256, math.ceil(1.2 * need / rate) + 64)))
         cand = system.sample_domain(m, generator=generator, dtype=dtype, device=device)
         drawn += m
-        keep = torch.ones(m, dtype=torch.bool, device=cand.device) if region is None \
-            else region(cand)
+        if region is not None:  # V only where the region admits the candidate
+            cand = cand[region(cand)]
         v = _values(vf, cand, T)
-        keep = keep & level_mask(v, level, system.mode)
+        keep = level_mask(v, level, system.mode)
         accepted += int(keep.sum())
         xs.append(cand[keep][:need])
         vs.append(v[keep][:need])

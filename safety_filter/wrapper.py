@@ -55,8 +55,10 @@ def delta_from_certificate(certificate: Any, value_function: ValueFunction | Non
     value function and its system."""
     from safety_filter.certificate import check_binding, load_certificate
 
+    bound = False  # binding already checked
     if isinstance(certificate, (str, os.PathLike)):
         certificate = load_certificate(certificate, value_function)
+        bound = value_function is not None
     if isinstance(certificate, (int, float)):
         delta, record = float(certificate), None
     elif isinstance(certificate, Mapping):
@@ -71,7 +73,8 @@ def delta_from_certificate(certificate: Any, value_function: ValueFunction | Non
         if record.get("certified") is False or (
                 "certified" not in record and record.get("converged") is False):
             raise ValueError("the verification did not converge: it certifies no level")
-        if value_function is not None and "value_function" in record and "system" in record:
+        if (value_function is not None and not bound and "value_function" in record
+                and "system" in record):
             check_binding(dict(record), value_function)
     if not np.isfinite(delta):
         raise ValueError(f"certified level must be finite, got {delta} (a level of -inf/+inf "
@@ -112,6 +115,8 @@ class SafetyFilterWrapper(gym.Wrapper):
         self.interventions = 0
         self.steps = 0
         self._backup_elapsed: float | None = None  # time into the current backup plan (avoid)
+        self._control_lo, self._control_hi = (np.asarray(b, dtype=np.float64)
+                                              for b in self.system.control_set.bounds)
 
     # ------------------------------------------------------------------ value queries
     def _tau(self, after_step: bool) -> float:
@@ -153,7 +158,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         with torch.no_grad():
             _, grad = self.value_function.value_and_gradient(x, tau)
         u = self.system.optimal_control(x, grad)[0].double().numpy()
-        lo, hi = (np.asarray(b) for b in self.system.control_set.bounds)
+        lo, hi = self._control_lo, self._control_hi
         return np.clip(2.0 * (u - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
 
     # ------------------------------------------------------------------ gymnasium API
