@@ -93,6 +93,11 @@ def test_hjr_plot_cli(tmp_path, capsys):
     assert rc == 0
     assert hjr(["plot", "rocket", "--out", str(out)]) == 2
     assert "needs --learned" in capsys.readouterr().err
+    # a verification certificate must belong to the learned model it is drawn with
+    shipped = Path(__file__).parents[1] / "safety_filter" / "certificates" / "dubins3d-avoid.json"
+    assert hjr(["plot", "dubins3d", "--learned", str(FIXTURES / "dubins3d-avoid-gt.npz"),
+                "--certificate", str(shipped), "--resolution", "21", "--out", str(out)]) == 2
+    assert "does not belong" in capsys.readouterr().err
 
 
 def test_headings_are_configurable():

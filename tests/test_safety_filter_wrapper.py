@@ -161,7 +161,8 @@ def test_filter_on_dubins3d_ground_truth_stops_every_collision():
     import gymnasium as gym
 
     from hj_envs.ground_truth import load_ground_truth
-    from safety_filter.demo import pursuit_policy, run_episodes
+    from safety_filter.demo import pursuit_policy
+    from safety_filter.episodes import run_episodes
 
     fixture = __import__("pathlib").Path(__file__).parent / "fixtures" / "dubins3d-avoid-gt.npz"
     vf = load_ground_truth(fixture)
@@ -219,7 +220,8 @@ def test_backup_plan_saves_a_state_the_stationary_policy_loses(monkeypatch):
 
     import gymnasium as gym
 
-    from safety_filter.demo import pursuit_policy, run_episodes
+    from safety_filter.demo import pursuit_policy
+    from safety_filter.episodes import run_episodes
     from training import load_value_function
 
     fix = Path(__file__).parent / "fixtures"
@@ -240,7 +242,8 @@ def test_shipped_multi_vehicle_filter_stops_every_collision_of_the_demo_agent():
     """The shipped 9-D model and certificate: the greedy agent of ``hjr demo`` never collides."""
     import gymnasium as gym
 
-    from safety_filter.demo import pursuit_policy, run_episodes
+    from safety_filter.demo import pursuit_policy
+    from safety_filter.episodes import run_episodes
     from safety_filter.pretrained import load_verified
 
     vf, cert = load_verified("multi-vehicle-collision")

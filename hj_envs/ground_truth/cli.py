@@ -76,14 +76,20 @@ def _load_vf(path: str | None, device: str = "cpu"):
     return training.load_value_function(p, device=device)
 
 
-def _delta(args: argparse.Namespace) -> float | None:
+def _delta(args: argparse.Namespace, learned=None) -> float | None:
+    """``--delta``, or the level of ``--certificate``: a verification certificate is checked (schema
+    and binding to ``learned``); a bare ``{"delta": ...}`` file is taken as it is."""
     if args.delta is not None:
         return float(args.delta)
     if args.certificate:
         record = json.loads(Path(args.certificate).read_text())
         if "delta" not in record:
             raise ValueError(f"{args.certificate} has no 'delta'")
-        return float(record["delta"])
+        if "schema" in record:  # a verification certificate: check it and its binding
+            from safety_filter.certificate import load_certificate  # noqa: PLC0415
+
+            return float(load_certificate(args.certificate, learned).delta)
+        return float(record["delta"])  # a bare {"delta": ...} record
     return None
 
 
@@ -93,7 +99,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     try:
         learned = _load_vf(args.learned, args.device)
         truth = _load_vf(args.truth, args.device)
-        delta = _delta(args)
+        delta = _delta(args, learned)
         kind = args.figure
         if kind == "dubins3d":
             fig = plotting.plot_dubins3d_slices(learned=learned, truth=truth, delta=delta,
