@@ -82,6 +82,16 @@ def _in_assured(s: SetLike, x: torch.Tensor, tau: float, level: float, mode: str
     return ~brt if mode == "avoid" else brt
 
 
+def _brt_and_assured(s: SetLike, x: torch.Tensor, tau: float, mode: str
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``(BRT [B], assured set [B], V [B] or None)`` at level 0 from one evaluation of ``s``."""
+    if isinstance(s, ValueFunction) or hasattr(s, "value"):
+        v = s.value(x, tau)
+        return v <= 0.0, (v > 0.0 if mode == "avoid" else v < 0.0), v
+    brt = in_brt(s, x, tau)
+    return brt, (~brt if mode == "avoid" else brt), None
+
+
 def _system_of(*objs: SetLike) -> ControlAffineSystem:
     for o in objs:
         if getattr(o, "system", None) is not None:
@@ -162,9 +172,8 @@ def compare_sets(
                   r=0, r_inter=0, r_union=0, r_fs=0, r_fu=0)
     dtype = torch.float32
     for x in sample_batches(system, n_samples, seed, batch_size, dtype=dtype, device=device):
-        b_l, b_t = in_brt(learned, x, t), in_brt(truth, x, t)
-        a_l = _in_assured(learned, x, t, 0.0, mode)
-        a_t = _in_assured(truth, x, t, 0.0, mode)
+        b_l, a_l, v = _brt_and_assured(learned, x, t, mode)
+        b_t, a_t, _ = _brt_and_assured(truth, x, t, mode)
         counts["inter"] += int((b_l & b_t).sum())
         counts["union"] += int((b_l | b_t).sum())
         counts["fs"] += int((a_l & ~a_t).sum())
@@ -174,7 +183,6 @@ def compare_sets(
         counts["b"] += int(b_l.sum())
         counts["b_true"] += int(b_t.sum())
         if delta is not None:
-            v = learned.value(x, t)
             a_r = v > delta if mode == "avoid" else v < delta
             b_r = v <= delta
             counts["r"] += int(a_r.sum())
@@ -292,7 +300,8 @@ def policy_rollout(
     vf: ValueFunction, x0: torch.Tensor, horizon: float | None = None, dt: float = 0.01,
     method: str = "rk4", record: bool = True,
 ) -> tuple[torch.Tensor | None, torch.Tensor]:
-    """Roll out the value-induced policy ``u = u*(x, grad V(x, tau))`` from ``x0``.
+    """Roll out the value-induced policy ``u = u*(x, grad V(x, tau))`` from ``x0`` (against the
+    disturbance's best response ``d*(x, grad V)`` when the system has one).
 
     The rollout starts at ``tau = T`` and steps ``ceil(T / dt)`` times with a zero-order hold on the
     control (the last step is shortened to end at ``tau = 0``). It is a small, self-contained helper
@@ -322,7 +331,8 @@ def policy_rollout(
         h = min(dt, tau)
         _, grad = vf.value_and_gradient(x, tau)
         u = system.optimal_control(x, grad)
-        x = step_tensor(system, x, u, h, method)
+        d = system.optimal_disturbance(x, grad)  # the worst case, as in verification rollouts
+        x = step_tensor(system, x, u, h, method, d)
         J = torch.minimum(J, system.target(x))
         tau = max(tau - h, 0.0)
         if record:
