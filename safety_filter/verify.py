@@ -249,8 +249,9 @@ def _journaled(executor, journal: Journal | None):
                     outs.append(o)
             else:
                 new = executor(vf, todo, config, region, progress, desc)
-                for t, o in zip(sorted(todo, key=lambda t: t.shard), new):
-                    journal.add(t, o)
+                task_of = {t.shard: t for t in todo}  # match by shard, whatever the order
+                for o in new:
+                    journal.add(task_of[o.shard], o)
                 outs.extend(new)
         return sorted(outs, key=lambda o: o.shard)
 
