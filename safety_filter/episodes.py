@@ -30,7 +30,13 @@ import numpy as np
 
 from safety_filter.scenario import _check_unit, clopper_pearson_upper, exact_sample_count
 
-__all__ = ["EpisodeCertificate", "EpisodeStats", "certify_episodes", "run_episodes"]
+__all__ = ["EpisodeCertificate", "EpisodeStats", "certify_episodes", "episode_succeeded",
+           "run_episodes"]
+
+
+def episode_succeeded(info: dict) -> bool:
+    """Whether an episode's last ``info`` marks success (``"success"``, or SB3's ``"is_success"``)."""
+    return bool(info.get("is_success", info.get("success", False)))
 
 
 @dataclass
@@ -80,7 +86,7 @@ def run_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episo
             raise RuntimeError(f"episode {k} did not end within max_steps={max_steps}")
         stats.returns.append(total)
         stats.failures += int(failed)
-        stats.successes += int(bool(info.get("is_success", info.get("success", False))))
+        stats.successes += int(episode_succeeded(info))
         if keep_paths:
             stats.paths.append(np.array(path))
     return stats

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from hj_envs.envs import ENV_PRESETS
+from safety_filter.episodes import episode_succeeded
 
 __all__ = ["EpisodeCostRecorder", "SafeRLReport", "register", "train_agent"]
 
@@ -44,7 +45,7 @@ class EpisodeCostRecorder(gym.Wrapper):
         if term or trunc:
             self.episodes.append({"return": self._ret, "cost": self._cost, "length": self._len,
                                   "interventions": self._active,
-                                  "success": bool(info.get("success", False))})
+                                  "success": episode_succeeded(info)})
         return obs, r, term, trunc, info
 
 
