@@ -133,6 +133,13 @@ _DUBINS3D_CPU = dict(
     lr_final_factor=0.05, pretrain_steps=300, steps=6000, curriculum_steps=4000,
     checkpoint_every=250)
 
+#: the CPU default of the higher-dimensional and user-defined systems: a short run (a start, not a
+#: converged value; the verification says how good it is)
+_CPU = dict(
+    width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
+    lr_final_factor=0.1, pretrain_steps=300, steps=4000, curriculum_steps=3000,
+    checkpoint_every=250)
+
 #: ``(system registry name, preset) -> field overrides``; "*" applies to every system
 PRESETS: dict[tuple[str, str], dict] = {
     ("*", "paper"): _PAPER,
@@ -148,22 +155,10 @@ PRESETS: dict[tuple[str, str], dict] = {
     # against a 101^3 grid (issue 3, item 2: <= 30 min, IoU >= 0.95, false-safe <= 1%).
     ("dubins3d-avoid", "cpu"): _DUBINS3D_CPU,
     ("dubins3d-reach", "cpu"): _DUBINS3D_CPU,
-    # Higher-dimensional systems: a short CPU run (a start, not a converged value).
-    ("multi-vehicle-collision", "cpu"): dict(
-        width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
-        lr_final_factor=0.1, pretrain_steps=300, steps=4000, curriculum_steps=3000,
-        checkpoint_every=250),
-    # Rocket: l(x) spans about [-10, 130] over the domain, so the network's output is scaled
-    # by 50 (V - l reaches tens of units within the horizon).
-    ("rocket-landing", "cpu"): dict(
-        width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
-        lr_final_factor=0.1, pretrain_steps=300, steps=4000, curriculum_steps=3000,
-        checkpoint_every=250, output_scale=50.0),
-    # Any other (e.g. user-defined) system: a modest CPU default.
-    ("*", "cpu"): dict(
-        width=128, depth=2, omega_0=15.0, points=8000, boundary_points=2000, lr=1e-3,
-        lr_final_factor=0.1, pretrain_steps=300, steps=4000, curriculum_steps=3000,
-        checkpoint_every=250),
+    # The 9-D system uses _CPU as it is (the "*" entry). Rocket: l(x) spans about [-10, 130] over
+    # the domain, so the network's output is scaled by 50 (V - l reaches tens of units).
+    ("rocket-landing", "cpu"): {**_CPU, "output_scale": 50.0},
+    ("*", "cpu"): _CPU,
 }
 
 

@@ -212,11 +212,12 @@ def train(
         return wall0 + time.perf_counter() - t0
 
     def checkpoint(step: int) -> None:
+        seconds = wall()  # one time for the state and the model metadata
         st = TrainState(step=step, model=vf.net.state_dict(), optim=optim.state_dict(),
                         rng=sampler.generator.get_state(), balance_weight=balance,
-                        wall_seconds=wall(), losses=last)
+                        wall_seconds=seconds, losses=last)
         meta = {"train": {"step": step, "total_steps": config.total_steps, "losses": last,
-                          "wall_seconds": wall(), "config": cfg_dict}}
+                          "wall_seconds": seconds, "config": cfg_dict}}
         save_value_function(vf, out, metadata=meta)
         if config.snapshot_every and step % config.snapshot_every == 0:
             save_value_function(vf, out / "snapshots" / f"model-{step:08d}.json", metadata=meta)
