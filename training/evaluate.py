@@ -25,14 +25,12 @@ __all__ = ["analytic_error", "brt_scores", "ground_truth"]
 
 def analytic_error(vf: ValueFunction, truth: ValueFunction, n: int = 10000, seed: int = 0
                    ) -> dict:
-    """``{"mean", "max"}`` of ``|V - V_true|`` over ``n`` uniform states and ``tau ~ U(0, T)``."""
-    system = vf.system
-    g = torch.Generator().manual_seed(int(seed))
-    x = system.sample_domain(n, g)
-    tau = torch.rand(n, generator=g) * system.horizon
-    with torch.no_grad():
-        e = (vf.value(x, tau) - truth.value(x, tau)).abs()
-    return {"mean": e.mean().item(), "max": e.max().item(), "n": n, "seed": seed}
+    """``{"mean", "max"}`` of ``|V - V_true|`` over ``n`` uniform states and ``tau ~ U(0, T)``
+    (:func:`hj_envs.metrics.value_error`)."""
+    from hj_envs.metrics import value_error  # noqa: PLC0415
+
+    err = value_error(vf, truth, n_samples=n, seed=seed)
+    return {"mean": err["mean_abs"], "max": err["max_abs"], "n": n, "seed": seed}
 
 
 def ground_truth(system: ControlAffineSystem, grid_points: int = 101,
