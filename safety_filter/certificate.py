@@ -6,7 +6,14 @@ A certificate holds everything :class:`~safety_filter.verify.VerificationResult`
 * ``value_function``: the value function's ``fingerprint()`` (its kind and the sha256 of its
   weights or defining data) -- a certificate is valid only for exactly that function;
 * ``system``: the system spec ``{"name", "mode", "params"}``;
-* ``guarantee``: the statement in words (informational; recomputed on load).
+* ``guarantee``: the statement in words;
+* ``integrity``: ``{"algorithm", "fields", "digest"}``: the sha256 of each other top-level field's
+  canonical JSON (keys sorted, no spaces, floats in Python's shortest round-trip form) and the
+  sha256 of that map; checked on every load, so an edited, added or removed field is refused by
+  name;
+* ``signature`` (optional): an Ed25519 signature of the digest (:mod:`safety_filter.signing`); a
+  load with ``public_key=`` requires it. The digest catches edits; only the signature catches an
+  edit whose author also recomputed the digest.
 
 Non-finite floats (``delta = -inf`` when no failure was ever found) are stored as the strings
 ``"inf"`` / ``"-inf"``. Files are written atomically (temporary file, then ``os.replace``) and read
@@ -15,26 +22,36 @@ with ``json`` only.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from hj_envs.fileio import atomic_write_text
 from hj_envs.system import canonical
 
-__all__ = ["SCHEMA", "SCHEMA_VERSION", "check_binding", "load_certificate", "result_to_dict",
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "check_binding", "check_integrity", "load_certificate",
+           "read_certificate", "result_to_dict", "seal", "sign_certificate", "training_state",
            "write_certificate"]
 
 SCHEMA = "hjr-verification-certificate"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: sealed (integrity digest, optional signature)
+INTEGRITY_ALGORITHM = "sha256/canonical-json/v1"
+#: top-level keys outside the digest: the seal itself
+_SEAL_KEYS = ("integrity", "signature")
 
 _FIELDS = (
     "delta", "converged", "status", "epsilon", "beta", "n_samples", "sample_method", "robust_k",
     "max_iterations", "seed", "shard_size", "rollout", "history", "confidence_bound",
     "final_failures", "fallback", "dt_check", "mode", "horizon", "elapsed_s", "executor", "extra",
+    "method", "confirm", "band",
 )
+#: fields added after certificates were first shipped, with the value a certificate without them
+#: has (issue 12: verification method, pilot method's confirming test, band certificate)
+_OPTIONAL_FIELDS = {"method": "paper", "confirm": None, "band": None}
 
 
 def _enc(obj: Any) -> Any:
@@ -61,19 +78,97 @@ def _dec(obj: Any) -> Any:
     return _dec_float(obj)
 
 
-def result_to_dict(result) -> dict:
-    """The JSON-ready certificate dict of a :class:`VerificationResult`."""
+def _canonical_json(value: Any) -> str:
+    return json.dumps(_enc(value), sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False)
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _integrity(record: Mapping) -> dict:
+    fields = {k: _sha(_canonical_json(v)) for k, v in sorted(record.items())
+              if k not in _SEAL_KEYS}
+    return {"algorithm": INTEGRITY_ALGORITHM, "fields": fields,
+            "digest": _sha(_canonical_json(fields))}
+
+
+def seal(record: Mapping, private_key: Any = None) -> dict:
+    """``record`` (JSON-encoded) with a fresh ``integrity`` block, signed when ``private_key``
+    (PEM path, PEM text or key object) is given; any old seal is dropped."""
+    out = {k: v for k, v in _enc(dict(record)).items() if k not in _SEAL_KEYS}
+    out["integrity"] = _integrity(out)
+    if private_key is not None:
+        from safety_filter.signing import sign_digest  # noqa: PLC0415
+
+        out["signature"] = sign_digest(out["integrity"]["digest"], private_key)
+    return out
+
+
+def sign_certificate(record: Mapping, private_key: Any) -> dict:
+    """A sealed ``record`` signed with ``private_key``; its integrity is checked first, so only an
+    intact certificate can be signed."""
+    check_integrity(record)
+    return seal(record, private_key)
+
+
+def check_integrity(record: Mapping, where: str = "certificate", public_key: Any = None) -> None:
+    """``ValueError`` unless ``record``'s contents match its ``integrity`` digest (naming every
+    edited, added or removed field) and, with ``public_key``, its signature verifies."""
+    seal_ = record.get("integrity")
+    if not isinstance(seal_, Mapping) or "fields" not in seal_ or "digest" not in seal_:
+        raise ValueError(f"{where}: no integrity digest (unsealed; re-issue it with hjr verify)")
+    if seal_.get("algorithm") != INTEGRITY_ALGORITHM:
+        raise ValueError(f"{where}: unknown integrity algorithm {seal_.get('algorithm')!r}")
+    stored = dict(seal_["fields"])
+    if _sha(_canonical_json(stored)) != seal_["digest"]:
+        raise ValueError(f"{where}: its integrity record was edited (the field digests do not "
+                         "match the certificate digest)")
+    now = _integrity({k: v for k, v in record.items() if k not in _SEAL_KEYS})["fields"]
+    changed = sorted(k for k in stored.keys() & now.keys() if stored[k] != now[k])
+    added, removed = sorted(now.keys() - stored.keys()), sorted(stored.keys() - now.keys())
+    if changed or added or removed:
+        parts = [f"edited field{'s' if len(changed) > 1 else ''} {', '.join(changed)}"] if changed \
+            else []
+        parts += [f"added {', '.join(added)}"] if added else []
+        parts += [f"removed {', '.join(removed)}"] if removed else []
+        raise ValueError(f"{where}: contents do not match its integrity digest ({'; '.join(parts)})"
+                         ": the certificate was changed after it was issued")
+    if public_key is not None:
+        from safety_filter.signing import verify_digest_signature  # noqa: PLC0415
+
+        verify_digest_signature(seal_["digest"], record.get("signature"), public_key, where)
+
+
+def training_state(vf) -> dict | None:
+    """The training progress a learned model's metadata records: ``{"step", "total_steps",
+    "complete"}`` (None for a model without one: a grid, an import, an analytic value)."""
+    meta = getattr(vf, "metadata", None) or {}
+    train = meta.get("train") if isinstance(meta, Mapping) else None
+    if not isinstance(train, Mapping) or "step" not in train:
+        return None
+    step, total = int(train["step"]), train.get("total_steps")
+    total = None if total is None else int(total)
+    return {"step": step, "total_steps": total, "complete": total is None or step >= total}
+
+
+def result_to_dict(result, private_key: Any = None) -> dict:
+    """The sealed, JSON-ready certificate dict of a :class:`VerificationResult` (signed with
+    ``private_key`` when given)."""
     d = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION,
          "system": result.system_spec, "value_function": result.value_fingerprint,
          "certified": result.certified, "guarantee": result.guarantee}
     for f in _FIELDS:
         d[f] = getattr(result, f)
-    return _enc(d)
+    return seal(d, private_key)
 
 
-def write_certificate(result, path: str | os.PathLike | None = None) -> str:
-    """Serialise ``result``; write atomically to ``path`` if given. Returns the JSON text."""
-    return write_json_atomic(path, result_to_dict(result))
+def write_certificate(result, path: str | os.PathLike | None = None, private_key: Any = None
+                      ) -> str:
+    """Serialise ``result`` (sealed; signed with ``private_key``); write atomically to ``path`` if
+    given. Returns the JSON text."""
+    return write_json_atomic(path, result_to_dict(result, private_key))
 
 
 def write_json_atomic(path: str | os.PathLike | None, obj: dict) -> str:
@@ -97,34 +192,57 @@ def check_binding(cert: dict, vf) -> None:
                          f"is {spec}")
 
 
-def load_certificate(path: str | os.PathLike, vf=None):
-    """Read a certificate; with ``vf``, check that it is bound to ``vf`` and its system.
+def check_record(raw: Any, where: str = "certificate", vf=None, public_key: Any = None) -> dict:
+    """Validate a certificate dict (schema, version, fields, integrity, signature with
+    ``public_key``, binding with ``vf``); returns it. ``ValueError`` naming the problem."""
+    if not isinstance(raw, Mapping) or raw.get("schema") != SCHEMA:
+        raise ValueError(f"{where}: not a {SCHEMA} file")
+    if raw.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"{where}: schema version {raw.get('schema_version')!r}, "
+                         f"this code reads {SCHEMA_VERSION}"
+                         + (" (version 1 certificates are unsealed: re-issue it with hjr verify)"
+                            if raw.get("schema_version") == 1 else ""))
+    check_integrity(raw, where, public_key)
+    missing = [f for f in (*_FIELDS, "system", "value_function")
+               if f not in raw and f not in _OPTIONAL_FIELDS]
+    if missing:
+        raise ValueError(f"{where}: certificate misses fields {missing}")
+    if vf is not None:
+        check_binding(raw, vf)
+    return _dec(dict(raw))
 
-    Returns a :class:`~safety_filter.verify.VerificationResult`. Raises ``ValueError`` for a file
-    that is not a certificate, has another schema version or misses fields, or (with ``vf``) a
-    fingerprint or system mismatch.
-    """
-    from safety_filter.verify import VerificationResult  # noqa: PLC0415
 
+def read_certificate(path: str | os.PathLike, vf=None, public_key: Any = None) -> dict:
+    """The checked certificate dict of the file ``path`` (see :func:`check_record`)."""
     try:
         raw = json.loads(Path(path).read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not a JSON certificate ({e})") from None
-    if not isinstance(raw, dict) or raw.get("schema") != SCHEMA:
-        raise ValueError(f"{path}: not a {SCHEMA} file")
-    if raw.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(f"{path}: schema version {raw.get('schema_version')!r}, "
-                         f"this code reads {SCHEMA_VERSION}")
-    missing = [f for f in (*_FIELDS, "system", "value_function") if f not in raw]
-    if missing:
-        raise ValueError(f"{path}: certificate misses fields {missing}")
-    if vf is not None:
-        check_binding(raw, vf)
-    d = _dec(raw)
-    kwargs = {f: d[f] for f in _FIELDS}
+    return check_record(raw, str(path), vf, public_key)
+
+
+def load_certificate(path: str | os.PathLike, vf=None, public_key: Any = None):
+    """Read a certificate; with ``vf``, check that it is bound to ``vf`` and its system; with
+    ``public_key`` (PEM path, PEM text, key object, or ``"project"`` for the shipped key), that it
+    is signed by that key.
+
+    Returns a :class:`~safety_filter.verify.VerificationResult`. Raises ``ValueError`` for a file
+    that is not a certificate, has another schema version, misses fields, was edited after it was
+    issued (naming the field), or (with ``vf``) a fingerprint or system mismatch, or (with
+    ``public_key``) a missing or invalid signature.
+    """
+    return record_to_result(read_certificate(path, vf, public_key), str(path))
+
+
+def record_to_result(raw: Mapping, where: str = "certificate"):
+    """A :class:`~safety_filter.verify.VerificationResult` from a checked certificate dict."""
+    from safety_filter.verify import VerificationResult  # noqa: PLC0415
+
+    d = _dec(dict(raw))
+    kwargs = {f: d.get(f, _OPTIONAL_FIELDS.get(f)) for f in _FIELDS}
     kwargs["system_spec"] = d["system"]
     kwargs["value_fingerprint"] = raw["value_function"]
     result = VerificationResult(**kwargs)
     if bool(raw.get("certified")) != result.certified:
-        raise ValueError(f"{path}: 'certified' flag disagrees with status/converged")
+        raise ValueError(f"{where}: 'certified' flag disagrees with status/converged")
     return result

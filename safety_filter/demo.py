@@ -1,24 +1,22 @@
-"""``hjr demo``: a greedy agent with and without the safety filter, on a shipped verified model.
+"""The demo of ``hjr demo``: a greedy agent with and without the safety filter.
 
 The agent steers each car straight at its goal (pure pursuit), so on ``Dubins3DAvoid-v0`` it
 drives into the obstacle and on ``MultiVehicleCollision-v0`` the cars meet in the centre. The
 same agent behind :class:`~safety_filter.wrapper.SafetyFilterWrapper` is run on the same seeds;
-the command prints collisions, successes and interventions and saves a picture of the paths.
+:func:`plot_demo` draws the paths of both (the command line lives in :mod:`hjr.commands.demo`).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
 
-from hj_envs.envs import ENV_PRESETS
 from safety_filter.episodes import EpisodeStats, run_episodes
 
-__all__ = ["EpisodeStats", "pursuit_policy", "register", "run_episodes"]
+__all__ = ["EpisodeStats", "plot_demo", "pursuit_policy", "run_episodes"]
 
 
 def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np.ndarray]:
@@ -46,7 +44,8 @@ def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np
     return act
 
 
-def _plot(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) -> None:
+def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) -> None:
+    """Save a two-panel PNG of ``raw`` and ``filtered`` episode paths (obstacle and goals drawn)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -70,58 +69,3 @@ def _plot(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) ->
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    import torch
-
-    from safety_filter.pretrained import load_verified
-    from safety_filter.wrapper import SafetyFilterWrapper
-
-    # single-state value queries: a thread pool only adds contention (it stalls on a busy core)
-    torch.set_num_threads(1)
-    vf, certificate = load_verified(args.model)
-    env_id = ENV_PRESETS[args.model][2]
-    raw_env = gym.make(env_id)
-    policy = pursuit_policy(raw_env)
-    raw = run_episodes(raw_env, policy, args.episodes, args.seed)
-    safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin)
-    filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
-    print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}..")
-    print(f"certified level delta = {safe_env.delta:+.4f}  ({certificate.get('guarantee', '')})")
-    print(f"{'':22s}{'failure rate':>14s}{'success rate':>14s}{'mean return':>13s}"
-          f"{'interventions':>15s}")
-    for name, st in (("greedy", raw), ("greedy + filter", filtered)):
-        s = st.summary()
-        print(f"{name:22s}{s['failure_rate']:14.2f}{s['success_rate']:14.2f}"
-              f"{s['mean_return']:13.1f}{s['intervention_rate']:15.2f}")
-    if args.out:
-        _plot(raw_env.unwrapped.system, raw, filtered, raw_env.unwrapped.task.goals(), args.out)
-        print(f"paths saved to {args.out}")
-    if args.certify_episodes:
-        from safety_filter.episodes import certify_episodes
-
-        cert = certify_episodes(safe_env, policy, args.certify_episodes, args.beta,
-                                seed=args.seed + 1_000_000)
-        print(f"episode certificate (filtered agent, fresh seeds): {cert.guarantee} "
-              f"{'Certified' if cert.certified else 'NOT certified'} at epsilon = "
-              f"{args.certify_episodes:g}.")
-    return 0
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="greedy agent with and without the safety filter "
-                                    "(shipped verified model)")
-    p.add_argument("--model", default="dubins3d-avoid",
-                   choices=["dubins3d-avoid", "multi-vehicle-collision"],
-                   help="shipped verified model (and its env)")
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
-    p.add_argument("--out", default="demo.png", help="PNG of the paths ('' for none)")
-    p.add_argument("--certify-episodes", type=float, default=0.0, metavar="EPSILON",
-                   help="also bound the filtered agent's episode failure probability by "
-                        "EPSILON (safety_filter.episodes; N = ln(beta) / ln(1 - EPSILON) episodes)")
-    p.add_argument("--beta", type=float, default=1e-6,
-                   help="confidence parameter of --certify-episodes")
-    p.set_defaults(func=_cmd_demo)

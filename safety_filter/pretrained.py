@@ -29,14 +29,13 @@ def certificate_path(name: str) -> Path:
 
 def load_verified(name: str, device: torch.device | str = "cpu"):
     """``(value_function, certificate dict)`` for a shipped verified model; the certificate's
-    binding to the weights and the system is checked on load."""
-    from safety_filter.certificate import load_certificate
+    integrity, its signature by the project's key (:data:`safety_filter.signing.PROJECT_PUBLIC_KEY`)
+    and its binding to the weights and the system are checked on load."""
+    from safety_filter.certificate import read_certificate
     from training.pretrained import load_pretrained
 
     names = verified_names()
     if name not in names:
         raise ValueError(f"no shipped verified model {name!r}; shipped: {names}")
     vf = load_pretrained(name, device=device)
-    path = certificate_path(name)
-    # one read: load_certificate validates the schema and the binding
-    return vf, load_certificate(path, vf).to_dict()
+    return vf, read_certificate(certificate_path(name), vf, public_key="project")

@@ -1,22 +1,26 @@
 """Safe RL with stable-baselines3: train an agent with or without the safety filter and count the
-failures it commits while learning (``hjr rl``).
+failures it commits while learning (the library of ``hjr rl``, :mod:`hjr.commands.rl`).
 
 Needs the ``rl`` extra (``pip install 'hj-envs[rl]'``).
 """
 
 from __future__ import annotations
 
-import argparse
+import csv
+import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from hj_envs.envs import ENV_PRESETS
 from safety_filter.episodes import episode_succeeded
 
-__all__ = ["EpisodeCostRecorder", "SafeRLReport", "register", "train_agent"]
+__all__ = ["AgentInterrupted", "EpisodeCostRecorder", "SafeRLReport", "train_agent"]
+
+EPISODE_FIELDS = ("episode", "return", "cost", "length", "interventions", "success")
 
 ALGOS = ("PPO", "SAC")
 
@@ -49,6 +53,15 @@ class EpisodeCostRecorder(gym.Wrapper):
         return obs, r, term, trunc, info
 
 
+class AgentInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM during :func:`train_agent`; ``report`` holds the model and the episodes so
+    far."""
+
+    def __init__(self, report: SafeRLReport):
+        super().__init__("agent training interrupted")
+        self.report = report
+
+
 @dataclass
 class SafeRLReport:
     env_id: str
@@ -58,6 +71,19 @@ class SafeRLReport:
     seed: int
     wall_s: float
     episodes: list[dict] = field(default_factory=list)
+    model: Any = field(default=None, repr=False)
+    interrupted: bool = False
+
+    def write_episodes_csv(self, path: str | os.PathLike) -> Path:
+        """One row per training episode (:data:`EPISODE_FIELDS`)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=EPISODE_FIELDS)
+            w.writeheader()
+            for i, e in enumerate(self.episodes):
+                w.writerow({"episode": i, **{k: e[k] for k in EPISODE_FIELDS[1:]}})
+        return path
 
     def summary(self, last: int = 20) -> dict:
         eps = self.episodes
@@ -76,10 +102,13 @@ class SafeRLReport:
 
 def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: int = 0,
                 value_function=None, certificate=None, margin: float = 0.02,
-                device: str = "cpu") -> SafeRLReport:
+                device: str = "cpu", tensorboard_log: str | None = None,
+                progress_bar: bool | None = None) -> SafeRLReport:
     """Train an SB3 agent on ``env_id``; with ``value_function`` and ``certificate`` the env is
-    wrapped in :class:`~safety_filter.wrapper.SafetyFilterWrapper`. Returns every episode's
-    return, cost and interventions during training."""
+    wrapped in :class:`~safety_filter.wrapper.SafetyFilterWrapper`. Returns the trained model and
+    every episode's return, cost and interventions during training. ``tensorboard_log``: SB3's
+    TensorBoard directory (needs ``tensorboard``). A ``KeyboardInterrupt`` (SIGINT, or SIGTERM
+    where the caller maps it so) raises :class:`AgentInterrupted` carrying the partial report."""
     try:
         import stable_baselines3 as sb3
     except ImportError as e:
@@ -93,11 +122,18 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
 
         env = SafetyFilterWrapper(env, value_function, certificate, margin=margin)
     recorder = EpisodeCostRecorder(env)
-    model = getattr(sb3, algo)("MlpPolicy", recorder, seed=seed, device=device, verbose=0)
+    model = getattr(sb3, algo)("MlpPolicy", recorder, seed=seed, device=device, verbose=0,
+                               tensorboard_log=tensorboard_log)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=int(timesteps), progress_bar=_has_rich())
+    bar = _has_rich() if progress_bar is None else progress_bar
+    try:
+        model.learn(total_timesteps=int(timesteps), progress_bar=bar)
+    except KeyboardInterrupt:
+        raise AgentInterrupted(SafeRLReport(
+            env_id, algo, int(timesteps), filtered, seed, time.perf_counter() - t0,
+            recorder.episodes, model, interrupted=True)) from None
     return SafeRLReport(env_id, algo, int(timesteps), filtered, seed, time.perf_counter() - t0,
-                        recorder.episodes)
+                        recorder.episodes, model)
 
 
 def _has_rich() -> bool:
@@ -107,37 +143,3 @@ def _has_rich() -> bool:
     except ImportError:
         return False
     return True
-
-
-def _cmd_rl(args: argparse.Namespace) -> int:
-    presets = {env_id: name for name, (_, _, env_id) in ENV_PRESETS.items()}
-    env_id = args.env if args.env in presets else ENV_PRESETS.get(args.env, (None, None, args.env))[2]
-    runs = [False, True] if args.compare else [bool(args.model)]
-    vf = cert = None
-    if any(runs):
-        from safety_filter.pretrained import load_verified
-
-        vf, cert = load_verified(args.model)
-    print(f"{env_id}: {args.algo}, {args.timesteps} steps, seed {args.seed}")
-    for with_filter in runs:
-        rep = train_agent(env_id, args.algo, args.timesteps, args.seed,
-                          vf if with_filter else None, cert, args.margin)
-        s = rep.summary()
-        label = "with filter" if with_filter else "no filter"
-        print(f"  {label:12s} episodes {s['episodes']:5d}  failed {s['failed_episodes']:5d} "
-              f"({s['failure_rate']:.1%})  return(last20) {s['return_last20']:7.1f}  "
-              f"success(last20) {s['success_last20']:.0%}  interventions "
-              f"{s['intervention_rate']:.1%}  {s['wall_s']:.0f}s")
-    return 0
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("rl", help="train an SB3 agent with/without the safety filter; count failures")
-    p.add_argument("env", nargs="?", default="dubins3d-avoid", help="env id or preset name")
-    p.add_argument("--algo", default="PPO", choices=ALGOS)
-    p.add_argument("--timesteps", type=int, default=20_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", default="dubins3d-avoid", help="shipped verified model for the filter")
-    p.add_argument("--margin", type=float, default=0.02)
-    p.add_argument("--compare", action="store_true", help="run without and with the filter")
-    p.set_defaults(func=_cmd_rl)

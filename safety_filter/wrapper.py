@@ -50,10 +50,11 @@ __all__ = ["SafetyFilterWrapper", "delta_from_certificate"]
 def delta_from_certificate(certificate: Any, value_function: ValueFunction | None = None) -> float:
     """The verified level from a certificate: a number, a
     :class:`~safety_filter.verify.VerificationResult`, a certificate dict, or the path of a
-    certificate JSON file. A certificate must be certified (an uncertified, non-converged result is
-    refused) and, when it records a binding and ``value_function`` is given, bound to exactly that
-    value function and its system."""
-    from safety_filter.certificate import check_binding, load_certificate
+    certificate JSON file. A certificate file or dict must be intact (its integrity digest is
+    checked: an edited field is refused by name) and certified (an uncertified, non-converged
+    result is refused) and, when it records a binding and ``value_function`` is given, bound to
+    exactly that value function and its system."""
+    from safety_filter.certificate import SCHEMA, check_binding, check_record, load_certificate
 
     bound = False  # binding already checked
     if isinstance(certificate, (str, os.PathLike)):
@@ -63,6 +64,9 @@ def delta_from_certificate(certificate: Any, value_function: ValueFunction | Non
         delta, record = float(certificate), None
     elif isinstance(certificate, Mapping):
         record = certificate
+        if record.get("schema") == SCHEMA:  # a certificate dict: schema, seal and binding
+            check_record(record, "certificate", value_function)
+            bound = value_function is not None
         delta = float(record["delta"])
     elif hasattr(certificate, "delta"):
         record = certificate.to_dict() if hasattr(certificate, "to_dict") else None

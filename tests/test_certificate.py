@@ -9,7 +9,7 @@ import torch
 from hj_envs.systems import SingleIntegrator, analytic_value_function
 from hj_envs.value import ShiftedValueFunction
 from safety_filter import RolloutConfig, load_certificate, verify
-from safety_filter.certificate import SCHEMA_VERSION
+from safety_filter.certificate import SCHEMA_VERSION, seal
 
 FAST = {"rollout_config": RolloutConfig(dt=0.05), "progress": False, "shard_size": 256,
         "dt_check_samples": 200}
@@ -50,7 +50,10 @@ def test_certificate_refuses_another_value_function_or_system(tmp_path, reach_ca
     raw = json.loads(path.read_text())
     raw["system"]["params"]["radius"] = 0.3
     path.write_text(json.dumps(raw))
-    with pytest.raises(ValueError, match="system"):
+    with pytest.raises(ValueError, match="edited field system"):
+        load_certificate(path, vf)
+    path.write_text(json.dumps(seal(raw)))  # re-sealed: intact, but bound to another system
+    with pytest.raises(ValueError, match="certificate is for system"):
         load_certificate(path, vf)
 
 
@@ -62,12 +65,15 @@ def test_schema_and_corruption_errors(tmp_path, reach_case):
     with pytest.raises(ValueError, match="schema version"):
         load_certificate(p)
     p.write_text(json.dumps({k: v for k, v in raw.items() if k != "delta"}))
+    with pytest.raises(ValueError, match="removed delta"):
+        load_certificate(p)
+    p.write_text(json.dumps(seal({k: v for k, v in raw.items() if k != "delta"})))
     with pytest.raises(ValueError, match="misses"):
         load_certificate(p)
     p.write_text("{not json")
     with pytest.raises(ValueError, match="JSON"):
         load_certificate(p)
-    p.write_text(json.dumps(dict(raw, certified=False)))
+    p.write_text(json.dumps(seal(dict(raw, certified=False))))
     with pytest.raises(ValueError, match="certified"):
         load_certificate(p)
 

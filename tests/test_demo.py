@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from hj_envs.cli import main
+from hjr.main import main
 from safety_filter.pretrained import load_verified, verified_names
 
 

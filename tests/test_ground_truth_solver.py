@@ -76,7 +76,7 @@ def test_package_works_without_the_extra_and_says_how_to_install():
         "sys.modules['jax'] = None; sys.modules['hj_reachability'] = None\n"
         "import hj_envs, hj_envs.metrics, hj_envs.plotting\n"
         "from hj_envs.ground_truth import solve, load_ground_truth, GroundTruthUnavailableError\n"
-        "from hj_envs.cli import main\n"
+        "from hjr.main import main\n"
         "assert main(['list', '--json']) == 0\n"
         "try:\n"
         "    solve(hj_envs.make_system('dubins3d-avoid'), 11)\n"
@@ -91,8 +91,8 @@ def test_package_works_without_the_extra_and_says_how_to_install():
 def test_hjr_ground_truth_cli_writes_a_loadable_file(tmp_path, capsys):
     import json
 
-    from hj_envs.cli import main
     from hj_envs.ground_truth import load_ground_truth
+    from hjr.main import main
 
     out = tmp_path / "si.npz"
     rc = main(["ground-truth", "single-integrator", "--param", "dim=1", "--grid", "41",

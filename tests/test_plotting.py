@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from hj_envs.cli import main as hjr
 from hj_envs.ground_truth import load_ground_truth
 from hj_envs.plotting import (
     plot_brt_slices,
@@ -20,6 +19,7 @@ from hj_envs.plotting import (
 )
 from hj_envs.systems import Dubins3D, MultiVehicleCollision, RocketLanding
 from hj_envs.value import AnalyticValueFunction
+from hjr.main import main as hjr
 
 FIXTURES = Path(__file__).parent / "fixtures"
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -172,22 +172,15 @@ def test_presets_and_user_system():
 
 
 def test_cli_train_smoke(tmp_path, capsys):
-    import argparse
+    from hjr.main import main
 
-    from training import cli
-
-    parser = argparse.ArgumentParser()
-    cli.register(parser.add_subparsers())
-    args = parser.parse_args(["train", "single-integrator", "--preset", "cpu", "--out",
-                              str(tmp_path / "cli"), "--steps", "4", "--curriculum-steps", "2",
-                              "--points", "64", "--width", "8", "--no-progress",
-                              "--pretrain-steps", "1"])
-    assert args.func(args) == 0
+    assert main(["train", "single-integrator", "--preset", "cpu", "--out",
+                 str(tmp_path / "cli"), "--steps", "4", "--curriculum-steps", "2",
+                 "--points", "64", "--width", "8", "--no-progress", "--pretrain-steps", "1"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["steps"] == 4 and out["kind"] == "siren"
-    args = parser.parse_args(["train", "single-integrator", "--preset", "nope", "--out",
-                              str(tmp_path / "cli2")])
-    assert args.func(args) == 2
+    assert main(["train", "single-integrator", "--preset", "nope", "--out",
+                 str(tmp_path / "cli2")]) == 2
     assert "unknown preset 'nope'" in capsys.readouterr().err
 
 

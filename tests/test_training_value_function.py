@@ -198,10 +198,9 @@ def test_target_feature_gradient(param):
 
 @pytest.mark.skipif(not REF.exists(), reason="reference networks not present")
 def test_import_reference_refuses_tampering_and_cli(tmp_path, capsys):
-    import argparse
     import shutil
 
-    from training import cli
+    from hjr.main import main
 
     src = REF / "dubins3d-avoid-poor"
     bad = tmp_path / "bad"
@@ -217,10 +216,7 @@ def test_import_reference_refuses_tampering_and_cli(tmp_path, capsys):
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ValueError, match="check points"):
         import_reference(bad)
-    parser = argparse.ArgumentParser()
-    cli.register(parser.add_subparsers())
-    args = parser.parse_args(["import-reference", str(src), "--out", str(tmp_path / "conv")])
-    assert args.func(args) == 0
+    assert main(["import-reference", str(src), "--out", str(tmp_path / "conv")]) == 0
     out = json.loads(capsys.readouterr().out)
     vf = load_value_function(tmp_path / "conv", system="dubins3d-avoid")
     assert vf.fingerprint()["sha256"] == out["sha256"]

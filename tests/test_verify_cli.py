@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from hj_envs.cli import main
 from hj_envs.systems import SingleIntegrator, analytic_value_function
+from hjr.main import main
 from safety_filter import RolloutConfig, load_certificate, validate, verify
 
 FIX = Path(__file__).parent / "fixtures"
@@ -44,7 +44,7 @@ def test_cli_bad_input(tmp_path, capsys):
     rc = main(["verify", str(FIX / "dubins3d-avoid-gt.npz"), "--epsilon", "1.5", "--quiet"])
     assert rc == 2 and "epsilon" in capsys.readouterr().err
     rc = main(["verify", str(tmp_path / "missing.npz"), "--quiet"])
-    assert rc == 2 and "no such checkpoint" in capsys.readouterr().err
+    assert rc == 2 and "no such model" in capsys.readouterr().err
     rc = main(["verify", str(FIX / "dubins3d-avoid-gt.npz"), "--n-samples", "10", "--quiet"])
     assert rc == 2 and "too small" in capsys.readouterr().err
 

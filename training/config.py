@@ -19,8 +19,13 @@ from typing import Any
 
 from training.value_function import PARAMETERIZATIONS
 
-__all__ = ["PRESETS", "TrainConfig", "add_config_arguments", "config_from_args", "preset",
-           "preset_names"]
+#: config fields that change how a run is executed or reported, never its numbers (on one
+#: device): a resumed run may set them differently
+NON_SEMANTIC_FIELDS = frozenset({"threads", "progress", "tensorboard", "log_every",
+                                 "checkpoint_every", "snapshot_every"})
+
+__all__ = ["NON_SEMANTIC_FIELDS", "PRESETS", "TrainConfig", "add_config_arguments",
+           "config_from_args", "preset", "preset_names"]
 
 
 def _f(default: Any, doc: str) -> Any:
@@ -62,7 +67,8 @@ class TrainConfig:
     grad_clip: float = _f(0.0, "clip the gradient norm to this (0: off)")
     seed: int = _f(0, "seed of the initialisation and of every sample")
     device: str = _f("cpu", "torch device")
-    threads: int = _f(0, "torch CPU threads (0: leave torch's default)")
+    threads: int = _f(0, "torch CPU threads (0: auto, the cores idle at the start; "
+                         "hj_envs.cpu)")
     checkpoint_every: int = _f(500, "steps between checkpoints")
     snapshot_every: int = _f(0, "steps between kept model snapshots (0: none)")
     log_every: int = _f(10, "steps between CSV log rows")

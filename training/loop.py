@@ -15,7 +15,16 @@ checkpoint, :mod:`training.checkpoint`), and ``snapshots/`` when ``snapshot_ever
 
 Determinism: all randomness comes from one seeded ``torch.Generator`` (sampling) and the seeded
 initialisation, and the checkpoint stores the generator state, so a resumed run takes exactly the
-steps of an uninterrupted one (bit-identical weights on the same device and thread count).
+steps of an uninterrupted one (bit-identical weights on the same device).
+
+Interrupts: while :func:`train` runs in the main thread, SIGINT (Ctrl-C) and SIGTERM ask it to stop
+at the end of the current step; it writes a checkpoint at that step and raises
+:class:`TrainingInterrupted` (a ``KeyboardInterrupt``), from which ``resume=True`` continues
+exactly. A second signal stops at once (the last periodic checkpoint stays valid). The checkpoint
+(``state.json``) is written before the model files, so it is never behind the saved model.
+
+Settings that do not change the numbers (:data:`~training.config.NON_SEMANTIC_FIELDS`: threads,
+progress bar, logging, checkpoint cadence) may differ on resume; the others must match.
 """
 
 from __future__ import annotations
@@ -24,23 +33,27 @@ import contextlib
 import csv
 import json
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
+from hj_envs.cpu import set_threads
 from hj_envs.fileio import atomic_write_json
 from hj_envs.system import ControlAffineSystem
 from training.checkpoint import TrainState, load_train_state, save_train_state
-from training.config import TrainConfig
+from training.config import NON_SEMANTIC_FIELDS, TrainConfig
 from training.io import save_value_function, spec_equal
 from training.losses import boundary_loss, pde_loss
 from training.networks import Siren
 from training.sampling import Sampler
 from training.value_function import InputEncoding, NeuralValueFunction
 
-__all__ = ["NonFiniteLossError", "TrainResult", "build_value_function", "train"]
+__all__ = ["NonFiniteLossError", "TrainResult", "TrainingInterrupted", "build_value_function",
+           "train"]
 
 LOG_FIELDS = ["step", "phase", "tau_max", "loss", "pde", "boundary", "boundary_weight", "lr",
               "wall_s"]
@@ -48,6 +61,42 @@ LOG_FIELDS = ["step", "phase", "tau_max", "loss", "pde", "boundary", "boundary_w
 
 class NonFiniteLossError(RuntimeError):
     """A loss became NaN or infinite; the run stopped and kept its last good checkpoint."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped :func:`train` after a checkpoint at ``step`` in ``out_dir``."""
+
+    def __init__(self, step: int, out_dir: Path, signal_name: str):
+        super().__init__(f"{signal_name}: training stopped at step {step} with a checkpoint in "
+                         f"{out_dir}")
+        self.step, self.out_dir, self.signal_name = step, Path(out_dir), signal_name
+
+
+class _StopOnSignal:
+    """While active (main thread only), SIGINT/SIGTERM set ``self.signal_name`` instead of
+    killing the process; a second signal raises ``KeyboardInterrupt`` at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.signal_name: str | None = None
+        self._old: dict = {}
+
+    def _handle(self, signum, frame) -> None:  # noqa: ARG002
+        if self.signal_name is not None:
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+
+    def __enter__(self) -> _StopOnSignal:
+        if self.enabled:
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
 
 
 @dataclass
@@ -143,6 +192,7 @@ def train(
     out_dir: str | os.PathLike | None = None,
     resume: bool = False,
     max_steps: int | None = None,
+    handle_signals: bool = True,
 ) -> TrainResult:
     """Train a DeepReach value function for ``system``.
 
@@ -153,6 +203,8 @@ def train(
         resume: continue from ``out_dir``'s checkpoint (its config and system must match); without
             it an existing checkpoint in ``out_dir`` is an error (nothing is overwritten silently).
         max_steps: stop (with a checkpoint) after this many total steps, e.g. to split a run.
+        handle_signals: stop on SIGINT/SIGTERM with a checkpoint at the current step (see the
+            module docstring); only in the main thread.
 
     Returns:
         :class:`TrainResult` (the trained value function and where it was written).
@@ -160,6 +212,7 @@ def train(
     Raises:
         NonFiniteLossError: a loss became NaN/inf (the last good checkpoint is kept).
         ValueError: bad config, or a resume against a different config or system.
+        TrainingInterrupted: SIGINT/SIGTERM; the checkpoint is at the interrupted step.
     """
     if not isinstance(system, ControlAffineSystem):
         raise TypeError(f"system must be a ControlAffineSystem, got {type(system).__name__}")
@@ -167,8 +220,7 @@ def train(
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{system.name}-{system.mode}"
     out.mkdir(parents=True, exist_ok=True)
-    if config.threads:
-        torch.set_num_threads(int(config.threads))
+    set_threads(config.threads)
     device = torch.device(config.device)
     cfg_dict, spec = config.to_dict(), system.spec()
 
@@ -186,11 +238,11 @@ def train(
                          "(--resume) to continue it, or choose another output directory")
     if resume and has_ckpt:
         state, meta = load_train_state(out)
-        if meta["config"] != cfg_dict:
-            diff = {k: (meta["config"].get(k), v) for k, v in cfg_dict.items()
-                    if meta["config"].get(k) != v}
+        diff = {k: (meta["config"].get(k), v) for k, v in cfg_dict.items()
+                if meta["config"].get(k) != v and k not in NON_SEMANTIC_FIELDS}
+        if diff:
             raise ValueError(f"{out}: cannot resume with a different config (checkpoint vs now: "
-                             f"{diff})")
+                             f"{diff}); only {sorted(NON_SEMANTIC_FIELDS)} may change")
 
         if not spec_equal(meta["system"], spec):
             raise ValueError(f"{out}: checkpoint is for system {meta['system']}, not {spec}")
@@ -218,10 +270,11 @@ def train(
                         wall_seconds=seconds, losses=last)
         meta = {"train": {"step": step, "total_steps": config.total_steps, "losses": last,
                           "wall_seconds": seconds, "config": cfg_dict}}
+        # the resume state first: state.json is never behind model.json
+        save_train_state(out, st, cfg_dict, spec)
         save_value_function(vf, out, metadata=meta)
         if config.snapshot_every and step % config.snapshot_every == 0:
             save_value_function(vf, out / "snapshots" / f"model-{step:08d}.json", metadata=meta)
-        save_train_state(out, st, cfg_dict, spec)
 
     bar_ctx = contextlib.nullcontext(None)
     if config.progress:
@@ -229,8 +282,9 @@ def train(
 
         bar_ctx = tqdm(total=total, initial=start, desc=f"train {system.name}/{system.mode}",
                        dynamic_ncols=True, mininterval=1.0)
+    stopper = _StopOnSignal(handle_signals)
     try:
-        with bar_ctx as bar:
+        with stopper, bar_ctx as bar:
             if start == 0 and (config.snapshot_every or total == 0):
                 checkpoint(0)
             for step in range(start, total):
@@ -304,8 +358,11 @@ def train(
                         bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()
                                          if v is not None}, refresh=False)
                 if done % config.checkpoint_every == 0 or done == total or \
-                        (config.snapshot_every and done % config.snapshot_every == 0):
+                        (config.snapshot_every and done % config.snapshot_every == 0) or \
+                        stopper.signal_name is not None:
                     checkpoint(done)
+                if stopper.signal_name is not None and done < total:
+                    raise TrainingInterrupted(done, out, stopper.signal_name)
     finally:
         log_fh.close()
         if tb is not None:

@@ -1,11 +1,13 @@
-"""``hjr verify``: scenario verification of a saved value function, writing a certificate.
+"""``hjr verify``: scenario verification of a value function, writing a sealed certificate.
 
-    hjr verify CHECKPOINT --epsilon 1e-3 --beta 1e-16 [--exact-n] [--robust-k K] --out CERT.json
+    hjr verify MODEL --epsilon 1e-3 --beta 1e-16 [--exact-n] [--robust-k K] --out CERT.json
+    hjr verify dubins3d-avoid --epsilon 1e-2 --beta 1e-6 --out cert.json --sign KEY.pem
 
-``CHECKPOINT`` is a trained model (``training.load_value_function``: run directory, model ``.json``
-or ``.safetensors``), a ground-truth grid (``.npz``, ``hj_envs.ground_truth.load_ground_truth``) or
-a directory of a published reference network (``config.json`` + ``.pth``,
-``training.import_reference``).
+``MODEL`` is a shipped model name (``hjr list``), a run directory, a model ``.json`` /
+``.safetensors``, a ground-truth ``.npz`` or a published DeepReach network's directory; a user's own
+system is named with ``--system module:Class``. The certificate records the training state of the
+checkpoint (a warning is printed for a run that has not finished). With ``--journal`` an
+interrupted run (Ctrl-C, SIGTERM) keeps every finished shard and the same command resumes it.
 """
 
 from __future__ import annotations
@@ -13,54 +15,62 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-__all__ = ["load_any_value_function", "register"]
+from hjr.errors import CLIError
+from hjr.loading import add_system_arguments, load_model, system_from_args
+
+__all__ = ["register"]
 
 
-def load_any_value_function(path: str, device: str = "cpu"):
-    """Load a value function from a checkpoint, a ground-truth ``.npz`` or a reference directory."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"no such checkpoint: {path}")
-    if p.suffix == ".npz" or (p.suffix == ".json" and p.with_suffix(".npz").exists()):
-        from hj_envs.ground_truth import load_ground_truth  # noqa: PLC0415
+def _check_args(args: argparse.Namespace) -> None:
+    for name in ("epsilon", "beta"):
+        v = getattr(args, name)
+        if not 0 < v < 1:
+            raise CLIError(f"--{name} must be in (0, 1), got {v:g}")
+    if args.threads < 0:
+        raise CLIError(f"--threads must be >= 0 (0: auto), got {args.threads}")
+    if args.sign:
+        from safety_filter.signing import load_private_key
 
-        return load_ground_truth(p)
-    if p.is_dir() and (p / "config.json").exists() and any(p.glob("*.pth")):
-        from training import import_reference  # noqa: PLC0415
+        load_private_key(args.sign)  # a bad key fails now, not after the verification
 
-        return import_reference(p, device=device)
-    from training import load_value_function  # noqa: PLC0415
 
-    return load_value_function(p, device=device)
+def _warn_training_state(state: dict | None) -> None:
+    if state is not None and not state["complete"]:
+        print(f"hjr verify: warning: the checkpoint is mid-run (step {state['step']} of "
+              f"{state['total_steps']}); the certificate is for these weights only, and the "
+              "record says so", file=sys.stderr)
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    import torch  # noqa: PLC0415
+    from hj_envs.cpu import set_threads
+    from safety_filter.certificate import training_state, write_certificate
+    from safety_filter.rollout import RolloutConfig
+    from safety_filter.validate import validate
+    from safety_filter.verify import verify
 
-    from safety_filter.rollout import RolloutConfig  # noqa: PLC0415
-    from safety_filter.validate import validate  # noqa: PLC0415
-    from safety_filter.verify import verify  # noqa: PLC0415
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    _check_args(args)
+    set_threads(args.threads)
+    vf = load_model(args.model, args.device, system_from_args(args))
+    state = training_state(vf)
+    _warn_training_state(state)
+    config = RolloutConfig(dt=args.dt, integrator=args.integrator, batch_size=args.batch_size)
+    executor = "ray" if args.ray else "local"
+    if args.refined:
+        return _refined(args, vf, config, executor)
     try:
-        vf = load_any_value_function(args.checkpoint, args.device)
-        config = RolloutConfig(dt=args.dt, integrator=args.integrator,
-                               batch_size=args.batch_size)
-        executor = "ray" if args.ray else "local"
-        if args.refined:
-            return _refined(args, vf, config, executor)
         result = verify(vf, args.epsilon, args.beta, args.seed, n_samples=args.n_samples,
                         exact_n=args.exact_n, robust_k=args.robust_k,
                         max_iterations=args.max_iterations, rollout_config=config,
                         shard_size=args.shard_size, executor=executor,
                         dt_check_samples=args.dt_check_samples, device=args.device,
                         progress=not args.quiet, journal=args.journal)
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as e:
-        print(f"hjr verify: error: {e}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        if args.journal:
+            print(f"hjr verify: interrupted; finished shards are in {args.journal}: rerun the same "
+                  "command to resume", file=sys.stderr)
+        raise
+    result.extra["training_state"] = state
     print(result.summary())
     if args.validate and result.certified:
         report = validate(vf, result, args.validate, args.seed, device=args.device,
@@ -68,16 +78,16 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         result.extra["validation"] = report.to_dict()
         print(report.summary())
     if args.out:
-        result.to_json(args.out)
-        print(f"certificate written to {args.out}")
+        write_certificate(result, args.out, private_key=args.sign)
+        print(f"certificate written to {args.out}{' (signed)' if args.sign else ''}")
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     return 0 if result.certified else 1
 
 
 def _refined(args: argparse.Namespace, vf, config, executor) -> int:
-    from safety_filter.certificate import write_json_atomic  # noqa: PLC0415
-    from safety_filter.refined import refined_verify  # noqa: PLC0415
+    from safety_filter.certificate import write_json_atomic
+    from safety_filter.refined import refined_verify
 
     res = refined_verify(vf, args.epsilon, args.beta, args.seed, bins=args.refined,
                          n_train=args.refined_train, target=args.refined_target,
@@ -95,7 +105,7 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
     print(res.guarantee)
     out = res.to_dict()
     if args.validate and any(r.certified for r in res.bins):
-        from safety_filter.validate import validate_refined  # noqa: PLC0415
+        from safety_filter.validate import validate_refined
 
         report = validate_refined(vf, res, args.validate, args.seed, device=args.device,
                                   progress=not args.quiet)
@@ -110,7 +120,10 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("verify", help="scenario-optimisation verification, writes a certificate",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoint", help="model checkpoint, ground-truth .npz or reference directory")
+    p.add_argument("model", metavar="MODEL",
+                   help="shipped model name, run directory, model file, ground-truth .npz or "
+                        "reference directory")
+    add_system_arguments(p)
     p.add_argument("--epsilon", type=float, default=1e-3, help="violation level (default 1e-3)")
     p.add_argument("--beta", type=float, default=1e-16, help="confidence parameter (1e-16)")
     p.add_argument("--seed", type=int, default=0, help="run seed")
@@ -121,7 +134,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-samples", type=int, default=None, help="override N (checked)")
     p.add_argument("--max-iterations", type=int, default=20, help="M (default 20)")
     p.add_argument("--dt", type=float, default=0.0025, help="rollout step (default 0.0025)")
-    p.add_argument("--integrator", default="euler", choices=("euler", "rk4"))
+    p.add_argument("--integrator", default="euler", choices=("euler", "rk4"),
+                   help="rollout integrator (default euler)")
     p.add_argument("--batch-size", type=int, default=65536, help="rollout chunk size")
     p.add_argument("--shard-size", type=int, default=8192, help="states per shard")
     p.add_argument("--dt-check-samples", type=int, default=2000,
@@ -137,9 +151,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refined-target", choices=("error", "cost"), default="error",
                    help="what the bin predictor learns: V - J (default) or the cost J (paper)")
     p.add_argument("--ray", action="store_true", help="run shards on Ray (extra 'distributed')")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (default 0: auto, the cores idle now)")
     p.add_argument("--out", default=None, metavar="CERT.json", help="certificate path")
+    p.add_argument("--sign", default=None, metavar="KEY.pem",
+                   help="sign the certificate with this Ed25519 private key (hjr keygen)")
     p.add_argument("--json", action="store_true", help="also print the certificate")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_verify)

@@ -2,14 +2,17 @@
 
     hjr ground-truth dubins3d-avoid --grid 101 --times 21 --out gt/dubins3d-avoid-101.npz
     hjr ground-truth single-integrator --param dim=2 --grid 81 --out si2.npz
+    hjr ground-truth --system my_module:MySystem --grid 51 --out mine.npz
     hjr plot dubins3d --truth gt/dubins3d-avoid-101.npz [--learned MODEL] [--delta D |
         --certificate CERT.json] --out docs/figures/dubins3d-avoid.png
     hjr plot multivehicle --learned MODEL --certificate CERT.json --out slices.png
     hjr plot histogram --learned MODEL --certificate CERT.json --n 2000 --out hist.png
     hjr plot rocket --learned MODEL --certificate CERT.json --out rocket.png
+    hjr plot slices --learned MODEL --system my_module:MySystem --out mine.png
 
-``--learned`` and ``--truth`` take a ground-truth ``.npz`` or, for learned models, anything
-``training.load_value_function`` reads (imported only then, so hj_envs keeps no dependency on it).
+``--learned`` and ``--truth`` take anything ``hjr verify`` takes (a shipped name, a run directory,
+a model file, a ground-truth ``.npz``); a certificate is checked (integrity and binding to
+``--learned``) before its level is drawn.
 """
 
 from __future__ import annotations
@@ -19,61 +22,40 @@ import json
 import sys
 from pathlib import Path
 
+from hjr.errors import CLIError
+from hjr.loading import (
+    add_system_arguments,
+    load_model,
+    parse_params,
+    resolve_system,
+    system_from_args,
+)
+
 __all__ = ["register"]
-
-
-def _parse_params(items: list[str]) -> dict:
-    params = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--param expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            params[k] = json.loads(v)
-        except json.JSONDecodeError:
-            params[k] = v
-    return params
 
 
 def _cmd_ground_truth(args: argparse.Namespace) -> int:
     from hj_envs.ground_truth import GroundTruthUnavailableError, solve
-    from hj_envs.systems import make_system
 
+    if args.system_name and args.system:
+        raise CLIError("give the system once: as the positional SYSTEM or as --system")
+    if not (args.system_name or args.system):
+        raise CLIError("which system? give a registry name (see `hjr list`) or --system "
+                       "module:Class")
+    system = resolve_system(args.system_name or args.system, parse_params(args.param))
     try:
-        system = make_system(args.system, **_parse_params(args.param))
         grid = args.grid if len(args.grid) > 1 else args.grid[0]
         vf = solve(system, grid_points=grid, horizon=args.horizon, times=args.times,
                    accuracy=args.accuracy, progress_bar=not args.quiet)
     except GroundTruthUnavailableError as e:
         print(f"hjr ground-truth: {e}", file=sys.stderr)
         return 3
-    except (ValueError, TypeError) as e:
-        print(f"hjr ground-truth: error: {e}", file=sys.stderr)
-        return 2
     npz, js = vf.save(args.out)
     frac = float((vf.values[-1] <= 0).mean())
     print(json.dumps({"out": str(npz), "metadata": str(js), "grid": list(vf.shape),
                       "taus": len(vf.taus), "solve_seconds": vf.metadata.get("solve_seconds"),
                       "brt_node_fraction": round(frac, 6), "sha256": vf.sha256()}, indent=1))
     return 0
-
-
-def _load_vf(path: str | None, device: str = "cpu"):
-    if path is None:
-        return None
-    p = Path(path)
-    if p.suffix in (".npz",) or (p.suffix == ".json" and p.with_suffix(".npz").exists()):
-        from hj_envs.ground_truth import load_ground_truth
-
-        return load_ground_truth(p)
-    try:
-        import importlib
-
-        training = importlib.import_module("training")
-    except ImportError as e:
-        raise ValueError(f"{path} is not a ground-truth .npz and the training package that "
-                         f"loads learned models is unavailable ({e})") from None
-    return training.load_value_function(p, device=device)
 
 
 def _delta(args: argparse.Namespace, learned=None) -> float | None:
@@ -86,46 +68,65 @@ def _delta(args: argparse.Namespace, learned=None) -> float | None:
         if "delta" not in record:
             raise ValueError(f"{args.certificate} has no 'delta'")
         if "schema" in record:  # a verification certificate: check it and its binding
-            from safety_filter.certificate import load_certificate  # noqa: PLC0415
+            from safety_filter.certificate import read_certificate
 
-            return float(load_certificate(args.certificate, learned).delta)
+            return float(read_certificate(args.certificate, learned)["delta"])
         return float(record["delta"])  # a bare {"delta": ...} record
     return None
+
+
+def _generic_slices(plotting, learned, truth, delta, args):
+    """(x0, x1) slices of any system: three panels over x2 (low, centre, high) when the system has
+    a third coordinate, else one panel."""
+    vf = learned if learned is not None else truth
+    if vf is None:
+        raise CLIError("hjr plot slices needs --learned and/or --truth")
+    system = vf.system
+    if system.state_dim < 2:
+        raise CLIError("hjr plot slices needs a system with at least two state coordinates")
+    if system.state_dim > 2:
+        lo, hi = float(system.domain_low[2]), float(system.domain_high[2])
+        dim, values = 2, [lo + 0.1 * (hi - lo), 0.5 * (lo + hi), hi - 0.1 * (hi - lo)]
+    else:
+        dim, values = 0, [0.5 * (float(system.domain_low[0]) + float(system.domain_high[0]))]
+    return plotting.plot_brt_slices(system, 0, 1, dim, values, learned=learned, delta=delta,
+                                    truth=truth, resolution=args.resolution, title=args.title,
+                                    slice_label=None if dim else "slice", xlim=args.xlim,
+                                    ylim=args.ylim)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from hj_envs import plotting
 
-    try:
-        learned = _load_vf(args.learned, args.device)
-        truth = _load_vf(args.truth, args.device)
-        delta = _delta(args, learned)
-        kind = args.figure
-        if kind == "dubins3d":
-            fig = plotting.plot_dubins3d_slices(learned=learned, truth=truth, delta=delta,
-                                                resolution=args.resolution, extent=args.extent,
+    system = system_from_args(args)
+    learned = load_model(args.learned, args.device, system) if args.learned else None
+    truth = load_model(args.truth, args.device, system) if args.truth else None
+    delta = _delta(args, learned)
+    kind = args.figure
+    if kind == "dubins3d":
+        fig = plotting.plot_dubins3d_slices(learned=learned, truth=truth, delta=delta,
+                                            resolution=args.resolution, extent=args.extent,
+                                            title=args.title)
+    elif kind == "slices":
+        fig = _generic_slices(plotting, learned, truth, delta, args)
+    elif learned is None:
+        raise CLIError(f"hjr plot {kind} needs --learned")
+    elif kind == "multivehicle":
+        fig = plotting.plot_multivehicle_slices(learned, delta=delta, truth=truth,
+                                                resolution=args.resolution,
+                                                xlim=args.xlim, ylim=args.ylim,
                                                 title=args.title)
-        elif learned is None:
-            raise ValueError(f"hjr plot {kind} needs --learned")
-        elif kind == "multivehicle":
-            fig = plotting.plot_multivehicle_slices(learned, delta=delta, truth=truth,
-                                                    resolution=args.resolution,
-                                                    xlim=args.xlim, ylim=args.ylim,
-                                                    title=args.title)
-        elif kind == "histogram":
-            fig = plotting.plot_min_distance_histogram(learned, delta=delta, n=args.n,
-                                                       seed=args.seed, dt=args.dt,
-                                                       title=args.title)
-        elif kind == "rocket":
-            fig = plotting.plot_rocket_slices(learned, delta=delta, truth=truth,
-                                              n_trajectories=args.n_trajectories, seed=args.seed,
-                                              dt=args.dt, resolution=args.resolution,
-                                              xlim=args.xlim, ylim=args.ylim, title=args.title)
-        else:  # argparse restricts choices
-            raise ValueError(f"unknown figure {kind!r}")
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        print(f"hjr plot: error: {e}", file=sys.stderr)
-        return 2
+    elif kind == "histogram":
+        fig = plotting.plot_min_distance_histogram(learned, delta=delta, n=args.n,
+                                                   seed=args.seed, dt=args.dt,
+                                                   title=args.title)
+    elif kind == "rocket":
+        fig = plotting.plot_rocket_slices(learned, delta=delta, truth=truth,
+                                          n_trajectories=args.n_trajectories, seed=args.seed,
+                                          dt=args.dt, resolution=args.resolution,
+                                          xlim=args.xlim, ylim=args.ylim, title=args.title)
+    else:  # argparse restricts choices
+        raise ValueError(f"unknown figure {kind!r}")
     out = plotting.save_figure(fig, args.out)
     print(out)
     return 0
@@ -135,9 +136,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ground-truth", help="solve a <= 4-D system's BRT on a grid (hj_reachability)",
                        description="Solve the backward reachable tube on a grid and save it as "
                                    ".npz + .json. Needs: pip install 'hj-envs[ground-truth]'.")
-    p.add_argument("system", help="registry name (see `hjr list`)")
-    p.add_argument("--param", action="append", metavar="KEY=VALUE",
-                   help="system parameter (JSON value), repeatable")
+    p.add_argument("system_name", nargs="?", default=None, metavar="SYSTEM",
+                   help="registry name (see `hjr list`) or module:Class")
+    add_system_arguments(p)
     p.add_argument("--grid", type=int, nargs="+", default=[101],
                    help="points per dimension: one int or one per dimension (default 101)")
     p.add_argument("--times", type=int, default=21, help="stored tau slices in [0, T] (21)")
@@ -151,7 +152,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = sub.add_parser("plot", help="the paper's figures as PNG",
                        description="Slices of learned / recovered / ground-truth BRTs, the 9-D "
                                    "minimum-distance histogram, rocket slices with trajectories.")
-    q.add_argument("figure", choices=["dubins3d", "multivehicle", "histogram", "rocket"])
+    q.add_argument("figure", choices=["dubins3d", "multivehicle", "histogram", "rocket", "slices"],
+                   help="which figure; 'slices' works for any system (x0-x1 panels)")
     q.add_argument("--learned", help="learned model (or any ground-truth .npz)")
     q.add_argument("--truth", help="ground-truth .npz")
     q.add_argument("--delta", type=float, help="recovered level delta")
@@ -168,5 +170,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--n-trajectories", type=int, default=5, help="rocket trajectories per slice")
     q.add_argument("--dt", type=float, default=0.01, help="rollout step")
     q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--device", default="cpu")
+    add_system_arguments(q)
+    q.add_argument("--device", default="cpu", help="torch device (default cpu)")
     q.set_defaults(func=_cmd_plot)

@@ -1,0 +1,7 @@
+"""``python -m hjr``."""
+
+import sys
+
+from hjr.main import main
+
+sys.exit(main())

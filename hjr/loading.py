@@ -1,0 +1,143 @@
+"""What the command line accepts for a system and for a model.
+
+* A **system** is a registry name (``hjr list``) or ``module:Class``, an importable subclass of
+  :class:`~hj_envs.system.ControlAffineSystem` (the module is imported from the current directory
+  or ``sys.path``); its constructor arguments come from repeatable ``--param KEY=VALUE`` flags
+  (values parsed as JSON where they parse, else taken as strings).
+* A **model** is a shipped name (``training/pretrained``, e.g. ``dubins3d-avoid``), a run
+  directory, a model ``.json`` / ``.safetensors``, a ground-truth ``.npz`` or a directory of a
+  published DeepReach network (``config.json`` + ``.pth``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import sys
+from pathlib import Path
+
+from hj_envs.system import ControlAffineSystem
+from hjr.errors import CLIError
+
+__all__ = ["add_system_arguments", "load_model", "parse_params", "resolve_system",
+           "shipped_certificate"]
+
+
+def parse_params(items: list[str] | None) -> dict:
+    """``["velocity=0.8", "name=x"]`` -> ``{"velocity": 0.8, "name": "x"}``."""
+    params: dict = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise CLIError(f"--param expects KEY=VALUE, got {item!r}")
+        try:
+            params[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            params[key] = raw
+    return params
+
+
+def _import_class(spec: str) -> type:
+    module_name, _, cls_name = spec.partition(":")
+    if not module_name or not cls_name:
+        raise CLIError(f"--system expects module:Class, got {spec!r}")
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise CLIError(f"cannot import module {module_name!r} of --system {spec}: {e}") from None
+    cls = getattr(module, cls_name, None)
+    if cls is None:
+        raise CLIError(f"module {module_name!r} has no {cls_name!r} (--system {spec})")
+    if not (isinstance(cls, type) and issubclass(cls, ControlAffineSystem)):
+        raise CLIError(f"--system {spec}: {cls_name} is not a ControlAffineSystem subclass")
+    return cls
+
+
+def resolve_system(spec: str, params: dict | None = None) -> ControlAffineSystem:
+    """A system from a registry name or ``module:Class``, built with ``params``."""
+    params = params or {}
+    if ":" in spec:
+        cls = _import_class(spec)
+        try:
+            return cls(**params)
+        except TypeError as e:
+            raise CLIError(f"cannot build {spec} with parameters {params}: {e}") from None
+    from hj_envs.systems import SYSTEMS, make_system
+
+    if spec not in SYSTEMS:
+        raise CLIError(f"unknown system {spec!r}; registered: {sorted(SYSTEMS)} "
+                       "(or give module:Class)")
+    try:
+        return make_system(spec, **params)
+    except TypeError as e:
+        raise CLIError(f"bad parameters {params} for system {spec!r}: {e}") from None
+
+
+def add_system_arguments(parser, required: bool = False) -> None:
+    """``--system NAME|module:Class`` and ``--param KEY=VALUE`` (repeatable)."""
+    parser.add_argument("--system", default=None, required=required, metavar="NAME|MODULE:CLASS",
+                        help="the model's system: a registry name or an importable "
+                             "ControlAffineSystem subclass module:Class (needed for a user's "
+                             "own system; checked against the model's stored spec)")
+    parser.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
+                        help="system constructor argument (JSON value), repeatable")
+
+
+def system_from_args(args) -> ControlAffineSystem | None:
+    """The ``--system``/``--param`` system, or None when ``--system`` is not given."""
+    if getattr(args, "system", None) is None:
+        if getattr(args, "param", None):
+            raise CLIError("--param needs --system")
+        return None
+    return resolve_system(args.system, parse_params(args.param))
+
+
+def _shipped_names() -> list[str]:
+    from training.pretrained import pretrained_names
+
+    return pretrained_names()
+
+
+def shipped_certificate(model: str) -> Path | None:
+    """The shipped certificate of a shipped model name, or None."""
+    from safety_filter.pretrained import certificate_path
+
+    if Path(model).exists() or model not in _shipped_names():
+        return None
+    path = certificate_path(model)
+    return path if path.is_file() else None
+
+
+def load_model(model: str, device: str = "cpu", system: ControlAffineSystem | None = None):
+    """Any value function the command line names (see the module docstring).
+
+    ``system``, when given, must equal the model's stored system (it is how a user's own system
+    is rebuilt). Raises :class:`CLIError` naming what was tried when ``model`` is none of them.
+    """
+    p = Path(model)
+    if not p.exists():
+        names = _shipped_names()
+        if model in names:
+            from training.pretrained import load_pretrained
+
+            vf = load_pretrained(model, device=device)
+            if system is not None and not system.same_as(vf.system):
+                raise CLIError(f"shipped model {model!r} is for {vf.system.spec()}, not "
+                               f"{system.spec()}")
+            return vf
+        raise CLIError(f"no such model file or run directory: {model} (nor is it a shipped "
+                       f"model name: {', '.join(names)})")
+    if p.suffix == ".npz" or (p.suffix == ".json" and p.with_suffix(".npz").exists()):
+        from hj_envs.ground_truth import load_ground_truth
+
+        return load_ground_truth(p, system=system)
+    if p.is_dir() and (p / "config.json").exists() and any(p.glob("*.pth")):
+        from training import import_reference
+
+        return import_reference(p, device=device)
+    from training import load_value_function
+
+    return load_value_function(p, device=device, system=system)
