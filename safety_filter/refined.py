@@ -36,15 +36,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from safety_filter.result import VerificationResult
 from safety_filter.rollout import RolloutConfig, rollout
-from safety_filter.verify import (
-    VerificationResult,
-    _values,
-    check_value_function,
-    derive_seed,
-    level_mask,
-    verify,
-)
+from safety_filter.sampling import _values, check_value_function, derive_seed, level_mask
+from safety_filter.verify import verify
 
 __all__ = ["BinRegion", "FailurePredictor", "RefinedResult", "refined_verify"]
 

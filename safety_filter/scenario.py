@@ -35,12 +35,15 @@ included explicitly.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 __all__ = [
     "binomial_cdf",
+    "ConfirmPlan",
     "clopper_pearson_upper",
+    "confirm_plan",
     "exact_sample_count",
     "paper_sample_count",
     "run_confidence",
@@ -173,3 +176,107 @@ def clopper_pearson_upper(failures: int, n: int, alpha: float) -> float:
             else:
                 hi = mid
         return hi
+
+
+#: share of the pilot method's error budget spent on the volume statement (see :func:`confirm_plan`)
+VOLUME_SHARE = 0.1
+
+
+@dataclass(frozen=True)
+class ConfirmPlan:
+    """Sizes of the pilot method's confirming test (:func:`confirm_plan`).
+
+    Attributes:
+        n: samples of each confirming test.
+        epsilon: the requested violation level ``eps``.
+        confirm_epsilon: ``eps_c = eps (1 - slack)``, the level the scenario statement is made at.
+        slack: ``eta``, the largest fraction of the tested set allowed between the tested level
+            and delta-hat (by volume).
+        max_between: ``c_max``, the most confirming samples allowed in that band.
+        robust_k: failures discarded by the scenario solution.
+        tests: ``M``, the confirming tests counted in the union bound.
+        bound: ``M (P[Bin(n, eps_c) <= k] + P[Bin(n, eta) <= c_max - 1])``, at most beta.
+    """
+
+    n: int
+    epsilon: float
+    confirm_epsilon: float
+    slack: float
+    max_between: int
+    robust_k: int
+    tests: int
+    bound: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _max_between(n: int, slack: float, budget: float) -> int:
+    """Largest ``c`` with ``P[Bin(n, slack) <= c - 1] <= budget`` (0 when even ``c = 1`` fails)."""
+    if slack <= 0.0 or binomial_cdf(0, n, slack) > budget:
+        return 0
+    lo, hi = 1, n  # cdf(lo - 1) <= budget
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if binomial_cdf(mid - 1, n, slack) <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+def confirm_plan(epsilon: float, beta: float, k: int = 0, tests: int = 1, slack: float = 0.01,
+                 n: int | None = None) -> ConfirmPlan:
+    """Sample size and acceptance rule of the pilot method's confirming test.
+
+    A confirming test draws ``n`` i.i.d. states uniform on the tested set ``S_L = {V > L}``
+    (avoid). Its scenario solution ``g`` is ``L`` if it saw at most ``k`` failures, else the
+    ``(k+1)``-th largest failing value. Two statements about these samples:
+
+    * (scenario, one decision variable, ``k`` discarded) the failing fraction of ``S_L`` above
+      ``g``, ``P_{S_L}(fails, V > g)``, exceeds ``eps_c`` with probability at most
+      ``P[Bin(n, eps_c) <= k]``;
+    * (order statistics) if at most ``c_max`` samples lie in ``{L < V <= g}``, the volume of that
+      band exceeds ``eta vol(S_L)`` with probability at most ``P[Bin(n, eta) <= c_max - 1]``
+      (``g`` is then a sample value with fewer than ``c_max`` samples below it, so the ``eta``
+      quantile of ``V`` on ``S_L`` holds at most ``c_max - 1`` samples).
+
+    Outside both events the failing fraction of ``{V > g}`` is at most
+    ``eps_c / (1 - eta) = eps``. A test is accepted (the run certifies ``delta_hat = g``) iff at
+    most ``c_max`` of its samples lie in ``{L < V <= g}`` (none when it saw at most ``k``
+    failures). With a union bound over the ``M = tests`` confirming tests a run may make, the
+    run's error probability is ``M (P[Bin(n, eps_c) <= k] + P[Bin(n, eta) <= c_max - 1])``;
+    ``n`` is the smallest with ``M P[Bin(n, eps_c) <= k] <= (1 - VOLUME_SHARE) beta`` and
+    ``c_max`` the largest that keeps the total at most ``beta``. ``slack = 0`` is the plain
+    zero-failure confirmation (``eps_c = eps``, ``c_max = 0``, all of beta on the first term);
+    a slack whose ``c_max`` would be 0 (too few samples for the volume statement, as at loose
+    settings) falls back to it. A given ``n`` is checked instead of sized.
+    """
+    eps, b = _check_unit("epsilon", epsilon), _check_unit("beta", beta)
+    k = _check_k(k)
+    if isinstance(tests, bool) or int(tests) < 1:
+        raise ValueError(f"tests must be >= 1, got {tests}")
+    m = int(tests)
+    eta = float(slack)
+    if not (0.0 <= eta < 1.0) or math.isnan(eta):
+        raise ValueError(f"slack must lie in [0, 1), got {slack!r}")
+    eps_c = eps * (1.0 - eta)
+    share = VOLUME_SHARE if eta > 0 else 0.0
+    sized = n is None
+    if n is None:
+        n = exact_sample_count(eps_c, b * (1.0 - share), k, m)
+    else:
+        n = int(n)
+        if run_confidence(n, eps_c, k, m) > b:
+            raise ValueError(
+                f"N={n} is too small for epsilon={eps:g} (confirming at {eps_c:g}), beta={b:g}, "
+                f"k={k}, M={m}: the binomial tail gives error probability "
+                f"{run_confidence(n, eps_c, k, m):.3g} > beta; need N >= "
+                f"{exact_sample_count(eps_c, b, k, m)}")
+    first = m * binomial_cdf(k, n, eps_c)
+    c_max = _max_between(n, eta, (b - first) / m) if eta > 0 else 0
+    if eta > 0 and c_max == 0:  # the slack buys nothing here: plain confirmation at eps
+        return confirm_plan(eps, b, k, m, 0.0, None if sized else n)
+    bound = first + (m * binomial_cdf(c_max - 1, n, eta) if c_max > 0 else 0.0)
+    return ConfirmPlan(n=int(n), epsilon=eps, confirm_epsilon=eps_c, slack=eta,
+                       max_between=int(c_max), robust_k=k, tests=m, bound=float(min(1.0, bound)))

@@ -21,16 +21,16 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from safety_filter.result import VerificationResult
 from safety_filter.rollout import RolloutConfig, rollout
-from safety_filter.scenario import clopper_pearson_upper
-from safety_filter.verify import (
-    VerificationResult,
+from safety_filter.sampling import (
     _values,
     check_value_function,
     derive_seed,
     level_mask,
     sample_level_set,
 )
+from safety_filter.scenario import clopper_pearson_upper
 
 __all__ = ["RefinedValidationReport", "ValidationReport", "validate", "validate_refined"]
 

@@ -42,20 +42,26 @@ def _unsafe_fraction_avoid(c, delta):
     return bad / (4.0 - math.pi * r_rec**2)
 
 
+@pytest.mark.parametrize("method", ["paper", "pilot"])
 @pytest.mark.parametrize("c", [0.0, 0.15, -0.1])
-def test_exact_and_shifted_analytic_avoid(c):
+def test_exact_and_shifted_analytic_avoid(c, method):
+    from safety_filter.scenario import confirm_plan
+
     _, vf = _si("avoid")
-    res = verify(ShiftedValueFunction(vf, c) if c else vf, EPS, BETA, seed=0, **FAST)
-    assert res.certified and res.status == "converged"
-    assert res.n_samples == 791
+    res = verify(ShiftedValueFunction(vf, c) if c else vf, EPS, BETA, seed=0, method=method,
+                 **FAST)
+    assert res.certified and res.status == "converged" and res.method == method
+    assert res.n_samples == (791 if method == "paper" else confirm_plan(EPS, BETA, 0, 8).n)
     # failing states are exactly {V_true <= 0} = {V <= c}: delta_hat sits just below c
     assert c - 0.02 <= res.delta <= c + 1e-6
 
 
+@pytest.mark.parametrize("method", ["paper", "pilot"])
 @pytest.mark.parametrize("c", [0.0, 0.1, -0.1])
-def test_exact_and_shifted_analytic_reach(c):
+def test_exact_and_shifted_analytic_reach(c, method):
     _, vf = _si("reach")
-    res = verify(ShiftedValueFunction(vf, c) if c else vf, EPS, BETA, seed=0, **FAST)
+    res = verify(ShiftedValueFunction(vf, c) if c else vf, EPS, BETA, seed=0, method=method,
+                 **FAST)
     assert res.certified
     # failing states are {V_true > 0} = {V > c} (up to dt error): delta_hat just above c
     assert c - 0.01 <= res.delta <= c + 0.02
@@ -74,8 +80,9 @@ def test_dubins3d_ground_truth_exact_and_shifted(mode):
         assert abs(res.delta - c) < 0.04, (mode, c, res.delta)
 
 
+@pytest.mark.parametrize("method", ["paper", "pilot"])
 @pytest.mark.parametrize("mode,c", [("avoid", 0.15), ("reach", -0.1)])
-def test_truly_unsafe_fraction_at_most_epsilon_over_20_seeds(mode, c):
+def test_truly_unsafe_fraction_at_most_epsilon_over_20_seeds(mode, c, method):
     _, vf = _si(mode)
     shifted = ShiftedValueFunction(vf, c)  # wrongly safe (avoid) / wrongly reachable (reach)
     frac = _unsafe_fraction_avoid if mode == "avoid" else _unsafe_fraction_reach
@@ -83,7 +90,8 @@ def test_truly_unsafe_fraction_at_most_epsilon_over_20_seeds(mode, c):
     assert uncorrected > 2 * EPS  # the learned set itself is badly wrong
     fractions = []
     for seed in range(20):
-        res = verify(shifted, EPS, BETA, seed=seed, **dict(FAST, dt_check_samples=0))
+        res = verify(shifted, EPS, BETA, seed=seed, method=method,
+                     **dict(FAST, dt_check_samples=0))
         assert res.certified
         fractions.append(frac(c, res.delta))
     assert max(fractions) <= EPS, fractions
@@ -147,7 +155,8 @@ def test_poor_value_function_gets_positive_delta_excluding_wrongly_safe(which):
 
 def test_non_convergence_is_never_a_guarantee_and_has_a_fallback():
     _, vf = _si("avoid")
-    res = verify(ShiftedValueFunction(vf, 0.2), EPS, BETA, seed=0, max_iterations=1, **FAST)
+    res = verify(ShiftedValueFunction(vf, 0.2), EPS, BETA, seed=0, max_iterations=1,
+                 method="paper", **FAST)
     assert not res.converged and not res.certified and res.status == "not_converged"
     assert res.guarantee.startswith("NOT CONVERGED")
     x = vf.system.sample_domain(100, torch.Generator().manual_seed(0))
@@ -161,7 +170,8 @@ def test_non_convergence_is_never_a_guarantee_and_has_a_fallback():
 
 def test_robust_k_accepts_k_failures_and_states_its_tail():
     _, vf = _si("reach")
-    res = verify(ShiftedValueFunction(vf, -0.1), EPS, BETA, seed=4, robust_k=3, **FAST)
+    res = verify(ShiftedValueFunction(vf, -0.1), EPS, BETA, seed=4, robust_k=3, method="paper",
+                 **FAST)
     from safety_filter.scenario import binomial_cdf, exact_sample_count
 
     assert res.sample_method == "exact" and res.robust_k == 3
@@ -175,7 +185,7 @@ def test_robust_k_accepts_k_failures_and_states_its_tail():
 
 def test_exact_n_uses_the_binomial_count():
     _, vf = _si("avoid")
-    res = verify(vf, EPS, BETA, seed=0, exact_n=True, **FAST)
+    res = verify(vf, EPS, BETA, seed=0, exact_n=True, method="paper", **FAST)
     assert res.sample_method == "exact"
     n = res.n_samples  # smallest N with M (1 - eps)^N <= beta, union over M = 20 iterations
     assert n == 491 and 20 * (1 - EPS) ** n <= BETA < 20 * (1 - EPS) ** (n - 1)
@@ -199,7 +209,11 @@ def test_bad_inputs_give_clear_errors():
     with pytest.raises(ValueError, match="beta"):
         verify(vf, EPS, 1.0, **FAST)
     with pytest.raises(ValueError, match="too small"):
+        verify(vf, EPS, BETA, n_samples=100, method="paper", **FAST)
+    with pytest.raises(ValueError, match="too small"):
         verify(vf, EPS, BETA, n_samples=100, **FAST)
+    with pytest.raises(ValueError, match="method"):
+        verify(vf, EPS, BETA, method="fast", **FAST)
     with pytest.raises(ValueError, match="system"):
         verify(vf, EPS, BETA, system=make_system("dubins3d-avoid"), **FAST)
     with pytest.raises(ValueError, match="system"):

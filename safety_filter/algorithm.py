@@ -1,0 +1,204 @@
+"""Algorithm 1 of Lin & Bansal and its cheaper pilot-and-confirm form, on shards.
+
+Both methods test a monotone sequence of levels (avoid: rising from ``-inf``; reach: falling from
+``+inf``, every inequality mirrored). A *test* draws fresh i.i.d. states of the level set
+``{V(x, T) > L}`` (or of its band, :func:`safety_filter.sampling.set_mask`), rolls them out and
+raises ``L`` to the largest learned value among the failures.
+
+``run_paper``: the published algorithm. Every iteration draws the full ``N``; the first one with at
+most ``k`` failures ends the run with ``delta_hat = L``. Each iteration could end the run, so the
+union bound is over all ``M`` of them.
+
+``run_pilot``: the same sequence of levels located with small *pilot* tests, which never end the
+run and are never used as evidence (they only propose levels), then one full *confirming* test on
+fresh samples (:func:`safety_filter.scenario.confirm_plan`): its scenario solution ``g`` (the level
+if it saw at most ``k`` failures, else its ``(k+1)``-th largest failing value) is accepted as
+``delta_hat`` when at most ``c_max`` of its samples lie between the level and ``g``. A confirming
+test that is not accepted raises the level to its largest failing value and the pilots resume.
+Only confirming tests can end the run, and each is counted in the union bound over ``M``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from safety_filter.sampling import MIN_ACCEPTANCE, EmptyLevelSetError
+from safety_filter.scenario import ConfirmPlan
+from safety_filter.shards import shard_tasks
+
+__all__ = ["AlgorithmOutcome", "TestContext", "run_paper", "run_pilot"]
+
+#: spawn-key tag of the pilot method's tests (the paper method's keys are ``(iteration, shard)``)
+PILOT_KEY = 100
+
+
+@dataclass
+class TestContext:
+    """What every test of one run shares."""
+
+    vf: object
+    run_exec: object
+    config: object
+    seed: int
+    shard_size: int
+    dtype: object
+    device: object
+    region: object = None
+    min_acceptance: float = MIN_ACCEPTANCE
+    progress: bool = False
+    width: float | None = None
+    key_prefix: tuple[int, ...] = ()
+    label: str = "verify"
+
+
+@dataclass
+class AlgorithmOutcome:
+    level: float
+    status: str
+    converged: bool
+    final_failures: int | None
+    history: list[dict]
+    last_tested: tuple[float, int, int] | None  # (level, failures, samples) of the last full test
+    confirm: dict | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def _avoid(ctx: TestContext) -> bool:
+    return ctx.vf.system.mode == "avoid"
+
+
+def _test(ctx: TestContext, index: int, n: int, level: float, key: tuple[int, ...], kind: str,
+          extremes: int = 0, edges: int = 0):
+    t0 = time.perf_counter()
+    tasks = shard_tasks(n, int(ctx.shard_size), index, level, ctx.seed, ctx.dtype, ctx.device,
+                        ctx.min_acceptance, key=ctx.key_prefix + key, width=ctx.width,
+                        extremes=extremes, edges=edges)
+    outs = ctx.run_exec(ctx.vf, tasks, ctx.config, ctx.region, ctx.progress,
+                        f"{ctx.label} {kind} {index}")
+    outs = sorted(outs, key=lambda o: o.shard)
+    failures = sum(o.failures for o in outs)
+    cands = sum(o.candidates for o in outs)
+    acc = sum(o.accepted_candidates for o in outs)
+    rec = {"iteration": index, "level": level, "samples": n, "failures": failures,
+           "next_delta": None, "candidates": cands,
+           "acceptance_rate": acc / cands if cands else 0.0,
+           "state_steps": sum(o.state_steps for o in outs),
+           "seconds": time.perf_counter() - t0}
+    return rec, outs
+
+
+def _empty_record(index: int, level: float, t0: float) -> dict:
+    return {"iteration": index, "level": level, "samples": 0, "failures": 0, "next_delta": None,
+            "candidates": None, "acceptance_rate": 0.0, "state_steps": 0,
+            "seconds": time.perf_counter() - t0}
+
+
+def _extreme(ctx: TestContext, outs) -> float:
+    ext = [o.extreme_failing_value for o in outs if o.extreme_failing_value is not None]
+    return max(ext) if _avoid(ctx) else min(ext)
+
+
+def _report(ctx: TestContext, kind: str, rec: dict) -> None:
+    if ctx.progress:
+        from tqdm.auto import tqdm  # noqa: PLC0415
+
+        tqdm.write(f"[{ctx.label}] {kind} {rec['iteration']}: level {rec['level']:.6g}, "
+                   f"{rec['failures']} failures in {rec['samples']} samples, acceptance "
+                   f"{rec['acceptance_rate']:.3f}, {rec['seconds']:.1f} s")
+
+
+def start_level(mode: str) -> float:
+    return -math.inf if mode == "avoid" else math.inf
+
+
+def run_paper(ctx: TestContext, n: int, k: int, max_iterations: int,
+              level: float | None = None) -> AlgorithmOutcome:
+    """Algorithm 1 as published (module docstring); ``level`` defaults to ``-inf`` / ``+inf``."""
+    level = start_level(ctx.vf.system.mode) if level is None else float(level)
+    history: list[dict] = []
+    status, converged, final_failures, last = "not_converged", False, None, None
+    for i in range(int(max_iterations)):
+        t0 = time.perf_counter()
+        try:
+            rec, outs = _test(ctx, i, n, level, (i,), "iteration")
+        except EmptyLevelSetError:
+            status = "empty"
+            history.append(_empty_record(i, level, t0))
+            break
+        history.append(rec)
+        _report(ctx, "iteration", rec)
+        last = (level, rec["failures"], n)
+        if rec["failures"] <= k:
+            status, converged, final_failures = "converged", True, rec["failures"]
+            break
+        level = _extreme(ctx, outs)
+        rec["next_delta"] = level
+    return AlgorithmOutcome(level, status, converged, final_failures, history, last)
+
+
+def _merged(values_lists, count: int, largest: bool) -> list[float]:
+    vals = [v for vs in values_lists if vs for v in vs]
+    return sorted(vals, reverse=largest)[:count]
+
+
+def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilots: int,
+              level: float | None = None) -> AlgorithmOutcome:
+    """The pilot-and-confirm method (module docstring) with ``plan.tests`` confirming tests."""
+    avoid = _avoid(ctx)
+    level = start_level(ctx.vf.system.mode) if level is None else float(level)
+    k, c_max = plan.robust_k, plan.max_between
+    history: list[dict] = []
+    status, converged, final_failures, last, confirm = "not_converged", False, None, None, None
+    index, confirms = 0, 0
+    while confirms < plan.tests:
+        t0, kind = time.perf_counter(), "pilot"
+        try:
+            for _ in range(int(max_pilots)):  # pilots: propose a level, never evidence
+                t0 = time.perf_counter()
+                rec, outs = _test(ctx, index, int(pilot_samples), level, (PILOT_KEY, index),
+                                  "pilot")
+                rec["test"] = "pilot"
+                history.append(rec)
+                _report(ctx, "pilot", rec)
+                index += 1
+                if rec["failures"] == 0:
+                    break
+                level = _extreme(ctx, outs)
+                rec["next_delta"] = level
+            t0, kind = time.perf_counter(), "confirm"
+            rec, outs = _test(ctx, index, plan.n, level, (PILOT_KEY, index), "confirm",
+                              extremes=k + 1, edges=c_max + 1)
+        except EmptyLevelSetError:
+            status = "empty"
+            rec = _empty_record(index, level, t0)
+            rec["test"] = kind
+            history.append(rec)
+            break
+        index += 1
+        confirms += 1
+        f = rec["failures"]
+        if f <= k:
+            g, between = level, 0
+        else:
+            top = _merged([o.failing_values for o in outs], k + 1, largest=avoid)
+            g = top[k]
+            edge = _merged([o.edge_values for o in outs], c_max + 1, largest=not avoid)
+            between = sum(1 for e in edge if (e <= g if avoid else e >= g))
+        accepted = between <= c_max
+        rec.update(test="confirm", scenario_level=g, between=between, max_between=c_max,
+                   accepted=accepted)
+        history.append(rec)
+        _report(ctx, "confirm", rec)
+        last = (level, f, plan.n)
+        confirm = {"level": level, "samples": plan.n, "failures": f, "scenario_level": g,
+                   "between": between, "accepted": accepted, "test": rec["iteration"]}
+        if accepted:
+            status, converged, final_failures, level = "converged", True, f, g
+            break
+        level = _extreme(ctx, outs)
+        rec["next_delta"] = level
+    out = AlgorithmOutcome(level, status, converged, final_failures, history, last, confirm)
+    out.extra = {"confirms": confirms, "pilots": sum(1 for h in history if h.get("test") == "pilot")}
+    return out

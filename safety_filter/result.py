@@ -1,0 +1,201 @@
+"""The outcome of a verification run: :class:`VerificationResult`, the content of a certificate,
+and the guarantee it supports in words."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from safety_filter.sampling import _values, level_mask
+
+__all__ = ["VerificationResult"]
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+@dataclass
+class VerificationResult:
+    """The outcome of :func:`verify` (and the content of a certificate).
+
+    Attributes:
+        delta: ``delta_hat``; the recovered set is ``{V(x, T) > delta}`` (reach: ``<``). When not
+            converged it is the algorithm's last update, which carries **no** guarantee.
+        converged: an iteration found at most ``robust_k`` failures (``certified`` iff True).
+        status: ``"converged"``, ``"not_converged"`` or ``"empty"`` (level set numerically empty).
+        history: per iteration: level tested, samples, failures, next delta, candidates drawn,
+            acceptance rate, state-steps, seconds.
+        confidence_bound: the bound on the run's error probability: ``M * P[Bin(N, eps) <= k]``
+            (paper), ``M (P[Bin(N, eps_c) <= k] + P[Bin(N, eta) < c_max])`` (pilot).
+        method: ``"paper"`` (Algorithm 1 as published) or ``"pilot"`` (levels located by pilot
+            tests, one confirming test; :mod:`safety_filter.algorithm`). Older certificates
+            without the field are ``"paper"``.
+        confirm: pilot method: the plan (``n``, ``confirm_epsilon``, ``slack``, ``max_between``,
+            ``tests``, ``pilot_samples``) and the last confirming test (``level`` tested,
+            ``failures``, ``scenario_level``, ``between``, ``accepted``); None for ``"paper"``.
+        band: the band certificate (:func:`safety_filter.band.certify_band`), or None.
+        fallback: when not converged, the guarantee that the last *tested* level does carry: its
+            failure fraction is at most the one-sided Clopper-Pearson bound at confidence ``1 - beta``.
+        dt_check: halving-dt comparison on a subsample (of the domain by default).
+    """
+
+    delta: float
+    converged: bool
+    status: str
+    epsilon: float
+    beta: float
+    n_samples: int
+    sample_method: str
+    robust_k: int
+    max_iterations: int
+    seed: int
+    shard_size: int
+    rollout: dict
+    history: list[dict]
+    confidence_bound: float
+    final_failures: int | None
+    fallback: dict | None
+    dt_check: dict | None
+    mode: str
+    horizon: float
+    system_spec: dict
+    value_fingerprint: dict
+    elapsed_s: float
+    executor: str = "local"
+    method: str = "paper"
+    confirm: dict | None = None
+    band: dict | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def certified(self) -> bool:
+        """True only for a converged run (non-convergence is never a guarantee)."""
+        return self.converged and self.status == "converged"
+
+    @property
+    def iterations(self) -> int:
+        return len(self.history)
+
+    @property
+    def guarantee(self) -> str:
+        """The statement this result supports, in words."""
+        T = self.horizon
+        if self.mode == "avoid":
+            rec, bad = (f"{{x in domain : V(x, T={T:g}) > {_fmt(self.delta)}}}",
+                        "enters the unsafe target within the horizon")
+        else:
+            rec, bad = (f"{{x in domain : V(x, T={T:g}) < {_fmt(self.delta)}}}",
+                        "fails to reach the goal within the horizon")
+        rollout_s = (f"{self.rollout['integrator']} integration, dt={self.rollout['dt']:g}")
+        if self.certified:
+            kk = ("no failure" if self.robust_k == 0 else
+                  f"{self.final_failures} failures (at most k={self.robust_k} allowed)")
+            dt_note = ""
+            if self.dt_check and not self.dt_check["passed"]:
+                d = self.dt_check
+                dt_note = (f" WARNING: the dt check failed ({d['changed']} of {d['states']} "
+                           f"failure flags changed at dt/2, tolerance {d['tolerance']:g}): the "
+                           "statement is about the discretised rollouts and may not carry over to "
+                           "the continuous-time system.")
+            return (
+                f"With probability at least 1 - {self.beta:g} over the verification samples, at "
+                f"most a fraction {self.epsilon:g} (by volume) of the recovered "
+                f"{'safe' if self.mode == 'avoid' else 'reach'} set {rec} {bad} under the "
+                f"value-induced policy ({rollout_s}); the states inside it that truly lie "
+                f"{'in the backward reachable tube' if self.mode == 'avoid' else 'outside the reach set'}"
+                f" are among those. {self._basis(kk)}{self._band_note()}{dt_note}")
+        if self.status == "empty":
+            return ("NO GUARANTEE at the requested level: the level set to be tested is "
+                    "numerically empty, so the recovered set is (treated as) empty.")
+        fb = self.fallback or {}
+        tail = ""
+        if fb:
+            tail = (f" The last tested level {_fmt(fb['level'])} (set "
+                    f"{'V >' if self.mode == 'avoid' else 'V <'} {_fmt(fb['level'])}) showed "
+                    f"{fb['failures']} failures in {fb['samples']} samples; its failure fraction is "
+                    f"at most {fb['epsilon']:.3g} with confidence 1 - {self.beta:g} (one-sided "
+                    f"Clopper-Pearson), a weaker certified level than epsilon={self.epsilon:g}.")
+        return (f"NOT CONVERGED after {self.iterations} iterations: no (epsilon={self.epsilon:g}, "
+                f"beta={self.beta:g}) guarantee holds for delta={_fmt(self.delta)}.{tail}")
+
+    def _basis(self, kk: str) -> str:
+        if self.method == "pilot" and self.confirm:
+            c = self.confirm
+            lv = _fmt(c["level"])
+            most = "largest" if self.mode == "avoid" else "smallest"
+            disc = "" if self.robust_k == 0 else f" after discarding k={self.robust_k}"
+            sol = ("delta-hat is that level" if c["failures"] <= self.robust_k else
+                   f"delta-hat is its scenario solution (the {most} failing value{disc})")
+            vol = ""
+            if c.get("max_between", 0) > 0:
+                vol = (f" and P[Bin(N, eta={c['slack']:g}) < c_max={c['max_between']}] for more "
+                       f"than eta of that set's volume between the tested level and delta-hat "
+                       f"({c['between']} samples were)")
+            return (f"Basis (method 'pilot': levels located by {c.get('pilots', 0)} pilot tests of "
+                    f"{c.get('pilot_samples', 0)} states, which only proposed levels and are not "
+                    f"evidence): the confirming test drew N={self.n_samples} fresh i.i.d. states "
+                    f"of the set at the tested level {lv} and saw {c['failures']} failures; "
+                    f"{sol}. Exact binomial tails, P[Bin(N, eps_c={c['confirm_epsilon']:.6g}) <= "
+                    f"{self.robust_k}] for a failing fraction above eps_c of the tested set"
+                    f"{vol}, with a union bound over M={self.max_iterations} confirming tests, "
+                    f"give error probability <= {self.confidence_bound:.3g} <= beta; outside that "
+                    f"event the failing fraction of the recovered set is at most eps_c / (1 - eta)"
+                    f" = {self.epsilon:g}.")
+        bound = {"paper": "the paper's N bound (Theorem 1)", "exact": "the exact binomial tail",
+                 "given": "a given N, checked against the exact binomial tail"}.get(
+                     self.sample_method, self.sample_method)
+        return (f"Basis (method 'paper', Algorithm 1 as published; N from {bound}): the final "
+                f"iteration drew N={self.n_samples} i.i.d. states of that set and saw {kk}; "
+                f"binomial tail with a union bound over M={self.max_iterations} iterations gives "
+                f"error probability <= {self.confidence_bound:.3g} <= beta.")
+
+    def _band_note(self) -> str:
+        b = self.band
+        if not b:
+            return ""
+        return " " + str(b.get("statement", ""))
+
+    def recovered_mask(self, vf, x: torch.Tensor) -> torch.Tensor:
+        """``[B, n] -> [B]`` bool: membership of the recovered set (all False unless certified)."""
+        if not self.certified:
+            return torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+        return level_mask(_values(vf, x, self.horizon), self.delta, self.mode)
+
+    # ------------------------------------------------------------------ certificate
+    def to_dict(self) -> dict:
+        from safety_filter.certificate import result_to_dict  # noqa: PLC0415
+
+        return result_to_dict(self)
+
+    def to_json(self, path=None) -> str:
+        """The certificate as JSON text; written atomically to ``path`` when given."""
+        from safety_filter.certificate import write_certificate  # noqa: PLC0415
+
+        return write_certificate(self, path)
+
+    def summary(self) -> str:
+        what = "iterations" if self.method == "paper" else "tests"
+        lines = [f"delta_hat = {_fmt(self.delta)}  ({self.status}, {self.iterations} {what}, "
+                 f"N = {self.n_samples}, method {self.method}, {self.sample_method} bound, "
+                 f"k = {self.robust_k})"]
+        for h in self.history:
+            tag = "it" if "test" not in h else h["test"]
+            lines.append(f"  {tag} {h['iteration']}: level {_fmt(h['level'])}, failures "
+                         f"{h['failures']}/{h['samples']}, acceptance {h['acceptance_rate']:.3f}, "
+                         f"{h['seconds']:.1f} s")
+        if self.dt_check:
+            d = self.dt_check
+            lines.append(f"  dt check: {d['changed']}/{d['states']} flags changed at dt/2 "
+                         f"(tolerance {d['tolerance']:g}): {'passed' if d['passed'] else 'FAILED'}")
+        if self.band:
+            b = self.band
+            lines.append(f"  band (width {b['width']:.4g}): {b['failures_at_delta']} failures in "
+                         f"{b['samples']} samples at delta_hat, failure bound "
+                         f"{b['bound_at_delta']:.3g} at confidence 1 - {b['beta']:g}; filter level "
+                         f"{_fmt(b['filter_delta'])} ({b['status']})")
+        lines.append(self.guarantee)
+        return "\n".join(lines)
+
+
