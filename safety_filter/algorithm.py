@@ -70,10 +70,11 @@ def _avoid(ctx: TestContext) -> bool:
 
 
 def _test(ctx: TestContext, index: int, n: int, level: float, key: tuple[int, ...], kind: str,
-          extremes: int = 0, edges: int = 0):
+          extremes: int = 0, edges: int = 0, width: float | None = None):
     t0 = time.perf_counter()
     tasks = shard_tasks(n, int(ctx.shard_size), index, level, ctx.seed, ctx.dtype, ctx.device,
-                        ctx.min_acceptance, key=ctx.key_prefix + key, width=ctx.width,
+                        ctx.min_acceptance, key=ctx.key_prefix + key,
+                        width=ctx.width if width is None else width,
                         extremes=extremes, edges=edges)
     outs = ctx.run_exec(ctx.vf, tasks, ctx.config, ctx.region, ctx.progress,
                         f"{ctx.label} {kind} {index}")
@@ -143,30 +144,74 @@ def _merged(values_lists, count: int, largest: bool) -> list[float]:
     return sorted(vals, reverse=largest)[:count]
 
 
+def _focus_width(ctx: TestContext, rec: dict, outs, level: float, focus: float) -> float | None:
+    """Width of the band above ``level`` holding about ``focus`` of the level set, from a clean
+    uniform pilot's values (None: too thin a band to sample, or no values)."""
+    rate = rec["acceptance_rate"]
+    share = max(float(focus), 4.0 * ctx.min_acceptance / rate) if rate > 0 else 1.0
+    if share >= 0.5:
+        return None
+    avoid = _avoid(ctx)
+    vals = _merged([o.edge_values for o in outs], rec["samples"], largest=not avoid)
+    j = int(math.ceil(share * rec["samples"]))
+    if j < 1 or j >= len(vals):
+        return None
+    w = abs(vals[j - 1] - level) if math.isfinite(level) else None
+    return w if w and math.isfinite(w) and w > 0 else None
+
+
 def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilots: int,
-              level: float | None = None) -> AlgorithmOutcome:
-    """The pilot-and-confirm method (module docstring) with ``plan.tests`` confirming tests."""
+              level: float | None = None, focus: float = 0.005) -> AlgorithmOutcome:
+    """The pilot-and-confirm method (module docstring) with ``plan.tests`` confirming tests.
+
+    Pilots come in two kinds, both mere proposals: *uniform* pilots on the level set, until one
+    is clean, then *focused* pilots on the band just above the level that holds about ``focus``
+    of the level set (where the largest failing values lie), until one is clean: ``n`` focused
+    samples resolve failing values as finely as ``n / focus`` uniform ones. A focused pilot draws
+    ``ceil(pilot_samples / 4)`` states (their trajectories start near the boundary and run
+    longest). ``focus = 0``: no focused pilots.
+    """
     avoid = _avoid(ctx)
     level = start_level(ctx.vf.system.mode) if level is None else float(level)
     k, c_max = plan.robust_k, plan.max_between
+    n_p = int(pilot_samples)
     history: list[dict] = []
     status, converged, final_failures, last, confirm = "not_converged", False, None, None, None
     index, confirms = 0, 0
+
+    def pilot(kind: str, width: float | None, edges: int = 0):
+        nonlocal index, level
+        n = n_p if width is None else max(1, math.ceil(n_p / 4))
+        rec, outs = _test(ctx, index, n, level, (PILOT_KEY, index), kind, edges=edges,
+                          width=width)
+        rec["test"] = kind
+        if width is not None:
+            rec["width"] = width
+        history.append(rec)
+        _report(ctx, kind, rec)
+        index += 1
+        if rec["failures"]:
+            level = _extreme(ctx, outs)
+            rec["next_delta"] = level
+        return rec, outs
+
     while confirms < plan.tests:
         t0, kind = time.perf_counter(), "pilot"
         try:
-            for _ in range(int(max_pilots)):  # pilots: propose a level, never evidence
+            rec, outs = None, None
+            for _ in range(int(max_pilots)):  # uniform pilots: propose a level, never evidence
                 t0 = time.perf_counter()
-                rec, outs = _test(ctx, index, int(pilot_samples), level, (PILOT_KEY, index),
-                                  "pilot")
-                rec["test"] = "pilot"
-                history.append(rec)
-                _report(ctx, "pilot", rec)
-                index += 1
+                rec, outs = pilot("pilot", None, edges=n_p if focus > 0 else 0)
                 if rec["failures"] == 0:
                     break
-                level = _extreme(ctx, outs)
-                rec["next_delta"] = level
+            width = (_focus_width(ctx, rec, outs, level, focus)
+                     if focus > 0 and rec is not None and rec["failures"] == 0 else None)
+            if width is not None:
+                for _ in range(int(max_pilots)):  # focused pilots on the band above the level
+                    t0, kind = time.perf_counter(), "focus"
+                    frec, _ = pilot("focus", width)
+                    if frec["failures"] == 0:
+                        break
             t0, kind = time.perf_counter(), "confirm"
             rec, outs = _test(ctx, index, plan.n, level, (PILOT_KEY, index), "confirm",
                               extremes=k + 1, edges=c_max + 1)
@@ -200,5 +245,8 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
         level = _extreme(ctx, outs)
         rec["next_delta"] = level
     out = AlgorithmOutcome(level, status, converged, final_failures, history, last, confirm)
-    out.extra = {"confirms": confirms, "pilots": sum(1 for h in history if h.get("test") == "pilot")}
+    out.extra = {"confirms": confirms,
+                 "pilots": sum(1 for h in history if h.get("test") in ("pilot", "focus")),
+                 "focused_pilots": sum(1 for h in history if h.get("test") == "focus"),
+                 "focus": float(focus)}
     return out

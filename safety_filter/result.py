@@ -134,7 +134,8 @@ class VerificationResult:
                        f"than eta of that set's volume between the tested level and delta-hat "
                        f"({c['between']} samples were)")
             return (f"Basis (method 'pilot': levels located by {c.get('pilots', 0)} pilot tests of "
-                    f"{c.get('pilot_samples', 0)} states, which only proposed levels and are not "
+                    f"{c.get('pilot_samples', 0)} states ({c.get('focused_pilots', 0)} on the band "
+                    f"just above the level), which only proposed levels and are not "
                     f"evidence): the confirming test drew N={self.n_samples} fresh i.i.d. states "
                     f"of the set at the tested level {lv} and saw {c['failures']} failures; "
                     f"{sol}. Exact binomial tails, P[Bin(N, eps_c={c['confirm_epsilon']:.6g}) <= "

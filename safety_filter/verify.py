@@ -11,7 +11,8 @@ Avoid (the target is unsafe); reach mirrors every inequality (``+inf``, ``<``, m
     else: not converged
 
 That is ``method="paper"``. The default ``method="pilot"`` tests the same monotone sequence of
-levels with small pilot samples, which only propose levels, and certifies with one full confirming
+levels with small pilot samples (uniform on the level set, then on the band just above the
+level), which only propose levels, and certifies with one full confirming
 test on fresh samples, sized by the exact binomial tail with a union bound over the ``M``
 confirming tests (:mod:`safety_filter.algorithm`, :func:`safety_filter.scenario.confirm_plan`).
 
@@ -108,6 +109,7 @@ def verify(
     pilot_samples: int | None = None,
     max_pilots: int = 50,
     slack: float = 0.01,
+    focus: float = 0.005,
     rollout_config: RolloutConfig | None = None,
     shard_size: int = 8192,
     executor: str | Executor | None = "local",
@@ -141,7 +143,11 @@ def verify(
             iterations (paper, default 20) or confirming tests (pilot, default 8; pilots are not
             counted, they cannot end the run).
         pilot_samples: states per pilot test (pilot method; default ``max(64, ceil(N / 16))``).
-        max_pilots: pilot tests in a row before a confirming test is made anyway.
+        max_pilots: pilot tests of one kind in a row before the next step is taken anyway.
+        focus: pilot method: after a clean uniform pilot, pilots on the band just above the
+            level that holds about this share of the level set (where the largest failing values
+            lie) refine the level before the confirming test (``ceil(pilot_samples / 4)`` states
+            each); 0: uniform pilots only.
         slack: pilot method: ``eta``, the largest volume fraction of the tested set that may lie
             between the tested level and delta-hat (the confirming test is made at
             ``eps (1 - eta)``; :func:`~safety_filter.scenario.confirm_plan`). 0: a confirming
@@ -212,6 +218,8 @@ def verify(
             raise ValueError(f"pilot_samples must be a positive integer, got {pilot_samples!r}")
         if isinstance(max_pilots, bool) or int(max_pilots) < 0:
             raise ValueError(f"max_pilots must be an integer >= 0, got {max_pilots!r}")
+        if not (0.0 <= float(focus) < 1.0):
+            raise ValueError(f"focus must lie in [0, 1), got {focus!r}")
     run_exec, exec_name = resolve_executor(executor)
     if journal is not None:
         header = {"value_function": _jsonable(vf.fingerprint()), "system": vf.system.spec(),
@@ -220,7 +228,7 @@ def verify(
                   "dtype": str(dtype), "device": str(device), "region": region is not None}
         if plan is not None:  # the paper method's header is unchanged
             header.update(method="pilot", pilot_samples=int(pilot_samples),
-                          max_pilots=int(max_pilots), slack=plan.slack)
+                          max_pilots=int(max_pilots), slack=plan.slack, focus=float(focus))
         run_exec = journaled(run_exec, Journal(journal, header))
     system_ = vf.system
     mode = system_.mode
@@ -230,7 +238,7 @@ def verify(
         out = run_paper(ctx, N, k, M)
         confirm = None
     else:
-        out = run_pilot(ctx, plan, int(pilot_samples), int(max_pilots))
+        out = run_pilot(ctx, plan, int(pilot_samples), int(max_pilots), focus=float(focus))
         confirm = dict(plan.to_dict(), pilot_samples=int(pilot_samples),
                        max_pilots=int(max_pilots), **out.extra, **(out.confirm or {}))
     level, status = out.level, out.status
