@@ -96,10 +96,25 @@ class SafetyFilterWrapper(gym.Wrapper):
         certificate: the verified level (see :func:`delta_from_certificate`).
         margin: how far inside the certified level the look-ahead state must stay for the agent's
             action to pass (value units; default 0).
+        band: a band certificate (:mod:`safety_filter.band`: a band dict or a band file), or
+            None to use the certificate's own ``band`` field when it has one, or False to ignore
+            bands. When the band failed more often than its epsilon, its certificate raised the
+            level inside the band; the filter then switches at that band-specific level
+            (``self.delta``; ``self.certified_delta`` keeps delta-hat), so its plans start in a
+            band that showed at most ``k`` failures in ``N_b`` samples.
+
+    What the filter guarantees with a band certificate (each statement with probability
+    ``1 - beta``, jointly ``1 - 2 beta``; by volume; for the certificate's rollouts): at most
+    ``epsilon`` of the recovered set fails under the backup plan, and at most ``eps_b`` of the band
+    ``{filter level < V(x, T) <= filter level + w}`` (reach mirrored), which holds every state a
+    plan can start from when ``w >= margin +`` the largest one-step value change
+    (:func:`safety_filter.band.band_width`). The band record's ``bound_at_delta`` is the band's
+    failure bound at delta-hat itself. Neither bounds a given agent's episodes (its plans start at
+    states it chooses); :func:`safety_filter.certify_episodes` does.
     """
 
     def __init__(self, env: gym.Env, value_function: ValueFunction, certificate: Any,
-                 margin: float = 0.0):
+                 margin: float = 0.0, band: Any = None):
         super().__init__(env)
         base = env.unwrapped
         for attr in ("system", "task", "state", "time_to_go"):
@@ -111,7 +126,18 @@ class SafetyFilterWrapper(gym.Wrapper):
         if not np.isfinite(margin) or margin < 0:
             raise ValueError(f"margin must be finite and >= 0, got {margin}")
         self.value_function = value_function
-        self.delta = delta_from_certificate(certificate, value_function)
+        self.delta = self.certified_delta = delta_from_certificate(certificate, value_function)
+        self.band_delta = None
+        if band is not False:
+            from safety_filter.band import filter_level  # noqa: PLC0415
+
+            level = filter_level(certificate, band)
+            if level is not None:
+                avoid = base.system.mode == "avoid"
+                if (level < self.delta) if avoid else (level > self.delta):
+                    raise ValueError(f"band level {level} lies outside the certified level "
+                                     f"{self.delta}: it belongs to another certificate")
+                self.delta = self.band_delta = float(level)
         self.margin = float(margin)
         self.system = base.system
         self._integrate = INTEGRATORS[base.integrator]
