@@ -59,8 +59,8 @@ from safety_filter.scenario import (
     run_confidence,
 )
 
-__all__ = ["BAND_SCHEMA", "band_path", "band_width", "certify_band", "filter_level", "load_band",
-           "shipped_band", "step_value_change", "write_band"]
+__all__ = ["BAND_SCHEMA", "attach_band", "band_path", "band_width", "certify_band", "env_for",
+           "filter_level", "load_band", "shipped_band", "step_value_change", "write_band"]
 
 BAND_SCHEMA = "hjr-band-certificate"
 BAND_SCHEMA_VERSION = 1
@@ -166,7 +166,7 @@ def certify_band(vf, result, width: float, *, epsilon: float | None = None,
     out = run_paper(ctx, n, k, M, level=delta)
     first = out.history[0] if out.history else None
     mode = vf.system.mode
-    if first is None or out.status == "empty":
+    if first is None or not first["samples"]:  # the band at delta-hat is numerically empty
         f0, bound0, frac0 = None, None, 0.0
     else:
         f0 = int(first["failures"])
@@ -291,3 +291,42 @@ def load_band(path: str | os.PathLike, certificate: Mapping | None = None, vf=No
     if vf is not None:
         check_binding(raw, vf)
     return _dec(raw)
+
+
+def env_for(system):
+    """A registered env of ``system`` (the first preset whose system is the same), or None."""
+    import gymnasium as gym  # noqa: PLC0415
+
+    from hj_envs.envs import ENV_PRESETS, register_envs  # noqa: PLC0415
+    from hj_envs.systems import make_system  # noqa: PLC0415
+
+    register_envs()
+    for system_name, _, env_id in ENV_PRESETS.values():
+        try:
+            if make_system(system_name).same_as(system):
+                return gym.make(env_id)
+        except (TypeError, ValueError):
+            continue
+    return None
+
+
+def attach_band(result, vf, margin: float = 0.02, width: float | None = None, env=None,
+                **kwargs) -> dict:
+    """Certify the band of a certified ``result`` and store it as ``result.band`` (so the
+    certificate written next carries it); returns the band dict.
+
+    ``width`` defaults to ``margin + step_value_change`` over one step of ``env`` (default: the
+    registered env of ``vf.system``; ``ValueError`` when there is none: give ``width``).
+    ``kwargs`` go to :func:`certify_band` (``epsilon``, ``beta``, ``executor``, ...)."""
+    if not result.certified:
+        raise ValueError("the verification did not certify a level: there is no band")
+    change = None
+    if width is None:
+        env = env if env is not None else env_for(vf.system)
+        if env is None:
+            raise ValueError(f"no registered env for {vf.system.spec()}: give the band width")
+        change = step_value_change(vf, env, result.delta)
+        width = float(margin) + change
+    band = certify_band(vf, result, width, margin=margin, step_change=change, **kwargs)
+    result.band = band
+    return band

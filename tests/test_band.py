@@ -146,3 +146,20 @@ def test_filter_switches_at_the_band_level():
     with pytest.raises(ValueError, match="outside the certified level"):
         SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert,
                             band={"filter_delta": d - 0.05})
+
+
+def test_attach_band_goes_into_the_certificate(tmp_path):
+    from safety_filter import load_certificate
+    from safety_filter.band import attach_band
+
+    vf = AnalyticValueFunction(_si(), lambda x, tau: torch.clamp(x.norm(dim=-1) - R, min=0) + 0.1,
+                               name="flat-disk-2")
+    res = verify(vf, 0.02, 1e-3, seed=2, **FAST)
+    with pytest.raises(ValueError, match="band width"):
+        attach_band(res, vf)  # no registered env of this system: the width must be given
+    band = attach_band(res, vf, width=0.05)
+    assert res.band is band and band["failures_at_delta"] == 0
+    res.to_json(tmp_path / "c.json")
+    back = load_certificate(tmp_path / "c.json", vf)
+    assert back.band["bound_at_delta"] == band["bound_at_delta"]
+    assert "Band certificate" in back.guarantee

@@ -1,0 +1,100 @@
+"""Band certificates of the shipped models (safety_filter.band), and the 9-D filter's episodes.
+
+For each shipped verified model: the band width ``w = margin + the largest one-step value change``
+(the env's own step, ``safety_filter.band.band_width``), the band certificate at the shipped
+certificate's ``(epsilon, beta)`` and rollout settings (``certify_band``), written as the sealed
+band file ``safety_filter/certificates/<name>.band.json`` beside the (signed, unchanged)
+certificate. With ``--episodes``: the filtered greedy agent of ``hjr demo --model
+multi-vehicle-collision`` behind the band-aware filter, certified per episode
+(``certify_episodes``, epsilon 0.01, beta 1e-6: 1,375 episodes, seeds from 1,000,000 as the demo
+uses). Results JSON in benchmarks/results/band_certificates.json.
+
+    python scripts/band_certificates.py                      # all four, then
+    python scripts/band_certificates.py --models multi-vehicle-collision --episodes --no-write
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+SHIPPED = ("dubins3d-avoid", "dubins3d-reach", "multi-vehicle-collision", "rocket-landing")
+RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "band_certificates.json"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--models", nargs="+", default=list(SHIPPED))
+    p.add_argument("--margin", type=float, default=0.02, help="the filter's margin (hjr demo's)")
+    p.add_argument("--no-write", action="store_true", help="do not (re)write the band files")
+    p.add_argument("--episodes", action="store_true",
+                   help="also certify the 9-D filtered demo agent's episodes (band-aware filter)")
+    p.add_argument("--json", default=str(RESULTS))
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    import gymnasium as gym
+
+    import hj_envs  # noqa: F401  (registers the envs)
+    from hj_envs.envs import ENV_PRESETS
+    from safety_filter.band import band_path, band_width, certify_band, load_band, write_band
+    from safety_filter.pretrained import certificate_path, load_verified
+
+    out = json.loads(Path(args.json).read_text()) if Path(args.json).is_file() else {}
+    out.setdefault("models", {})
+    for name in args.models:
+        t0 = time.perf_counter()
+        vf, cert = load_verified(name)
+        env = gym.make(ENV_PRESETS[name][2])
+        wd = band_width(vf, env, float(cert["delta"]), args.margin)
+        band = certify_band(vf, cert, wd["width"], margin=wd["margin"],
+                            step_change=wd["step_change"])
+        if not args.no_write:
+            write_band(band_path(certificate_path(name)), cert, band)
+        rec = {k: band[k] for k in ("width", "margin", "step_change", "delta", "epsilon", "beta",
+                                    "samples", "failures_at_delta", "bound_at_delta",
+                                    "band_fraction_at_delta", "filter_delta", "raised", "status",
+                                    "state_steps", "statement")}
+        rec["whole_set_epsilon"] = cert["epsilon"]
+        rec["whole_set_validation"] = (cert.get("extra") or {}).get("validation")
+        rec["tests"] = [(h["level"], h["failures"], h["samples"]) for h in band["history"]]
+        rec["seconds"] = time.perf_counter() - t0
+        out["models"][name] = rec
+        print(f"{name}: w = {wd['width']:.4g} (margin {wd['margin']:g} + step "
+              f"{wd['step_change']:.4g}); band at delta-hat {rec['failures_at_delta']} failures in "
+              f"{rec['samples']}, bound {rec['bound_at_delta']}; filter level "
+              f"{rec['filter_delta']:.6g} ({rec['status']}{', raised' if rec['raised'] else ''}); "
+              f"{rec['state_steps']:,d} state-steps, {rec['seconds']:.0f} s", flush=True)
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    if args.episodes:
+        from safety_filter import SafetyFilterWrapper, certify_episodes
+        from safety_filter.demo import pursuit_policy
+
+        name = "multi-vehicle-collision"
+        vf, cert = load_verified(name)
+        bpath = band_path(certificate_path(name))
+        band = load_band(bpath, cert, vf)["band"] if bpath.is_file() else \
+            out["models"][name]
+        t0 = time.perf_counter()
+        env = SafetyFilterWrapper(gym.make(ENV_PRESETS[name][2]), vf, cert, margin=args.margin,
+                                  band=band)
+        ep = certify_episodes(env, pursuit_policy(env), 0.01, 1e-6, seed=1_000_000)
+        out["episodes_9d"] = {"filter_delta": env.delta, "certified_delta": env.certified_delta,
+                              "band_delta": env.band_delta, "margin": args.margin,
+                              "episodes": ep.episodes, "failures": ep.failures,
+                              "failure_bound": ep.failure_bound, "beta": ep.beta,
+                              "certified_at_0.01": ep.certified, "successes": ep.successes,
+                              "seconds": time.perf_counter() - t0}
+        print(f"9-D filtered demo agent (band-aware filter, level {env.delta:.6g}): "
+              f"{ep.failures} failures in {ep.episodes} episodes, bound {ep.failure_bound:.4g} "
+              f"at confidence 1 - {ep.beta:g}; {ep.successes} successes", flush=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
