@@ -26,16 +26,20 @@ def test_cli_writes_a_bound_certificate(tmp_path, capsys):
     from hj_envs.ground_truth import load_ground_truth
 
     cert = load_certificate(out, load_ground_truth(FIX / "dubins3d-reach-gt.npz"))
-    assert cert.certified and cert.n_samples == 791 and abs(cert.delta) < 0.04
+    from safety_filter import confirm_plan, exact_sample_count
+
+    # the default method is "pilot" (a confirming test of the exact binomial N); "paper": 791
+    expect = 791 if cert.method == "paper" else confirm_plan(0.02, 1e-3, 0, cert.max_iterations).n
+    assert cert.certified and cert.n_samples == expect and abs(cert.delta) < 0.04
     rc = main(["verify", str(FIX / "dubins3d-reach-gt.npz"), "--epsilon", "0.02", "--beta",
                "1e-3", "--exact-n", "--robust-k", "2", "--dt", "0.05", "--quiet",
                "--dt-check-samples", "0", "--json"])
     out_text = capsys.readouterr().out
     raw = json.loads(out_text[out_text.index("\n{") + 1:])
     assert raw["robust_k"] == 2 and raw["sample_method"] == "exact"
-    from safety_filter import exact_sample_count
-
-    assert raw["n_samples"] == exact_sample_count(0.02, 1e-3, k=2, iterations=20)
+    m = raw["max_iterations"]
+    assert raw["n_samples"] == (exact_sample_count(0.02, 1e-3, k=2, iterations=m)
+                                if raw["method"] == "paper" else confirm_plan(0.02, 1e-3, 2, m).n)
     assert raw["final_failures"] <= 2 and raw["certified"]
     assert rc == 0
 
