@@ -167,7 +167,9 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
     Pilots come in two kinds, both mere proposals: *uniform* pilots on the level set, until one
     is clean, then *focused* pilots on the band just above the level that holds about ``focus``
     of the level set (where the largest failing values lie), until one is clean: ``n`` focused
-    samples resolve failing values as finely as ``n / focus`` uniform ones. A focused pilot draws
+    samples resolve failing values as finely as ``n / focus`` uniform ones; when a focused pilot's
+    largest failing value lies in the top half of its band (the failures extend above it), the
+    next band is twice as wide (at most 16 times the first). A focused pilot draws
     ``ceil(pilot_samples / 4)`` states (their trajectories start near the boundary and run
     longest). ``focus = 0``: no focused pilots.
     """
@@ -207,11 +209,15 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
             width = (_focus_width(ctx, rec, outs, level, focus)
                      if focus > 0 and rec is not None and rec["failures"] == 0 else None)
             if width is not None:
+                widest = 16.0 * width
                 for _ in range(int(max_pilots)):  # focused pilots on the band above the level
                     t0, kind = time.perf_counter(), "focus"
+                    below = level
                     frec, _ = pilot("focus", width)
                     if frec["failures"] == 0:
                         break
+                    if abs(level - below) > 0.5 * width:  # failures reach the band's top half:
+                        width = min(2.0 * width, widest)  # they extend above it, widen the band
             t0, kind = time.perf_counter(), "confirm"
             rec, outs = _test(ctx, index, plan.n, level, (PILOT_KEY, index), "confirm",
                               extremes=k + 1, edges=c_max + 1)
