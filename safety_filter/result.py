@@ -3,6 +3,7 @@ and the guarantee it supports in words."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -133,10 +134,12 @@ class VerificationResult:
                 vol = (f" and P[Bin(N, eta={c['slack']:g}) < c_max={c['max_between']}] for more "
                        f"than eta of that set's volume between the tested level and delta-hat "
                        f"({c['between']} samples were)")
-            return (f"Basis (method 'pilot': levels located by {c.get('pilots', 0)} pilot tests of "
-                    f"{c.get('pilot_samples', 0)} states ({c.get('focused_pilots', 0)} on the band "
-                    f"just above the level), which only proposed levels and are not "
-                    f"evidence): the confirming test drew N={self.n_samples} fresh i.i.d. states "
+            n_p, n_f = c.get("pilot_samples", 0), c.get("focused_pilots", 0)
+            return (f"Basis (method 'pilot': levels located by {c.get('pilots', 0)} pilot tests, "
+                    f"{c.get('pilots', 0) - n_f} of {n_p} states uniform on the level set and "
+                    f"{n_f} of {math.ceil(n_p / 4)} on the band just above the level, which only "
+                    f"proposed levels and are not evidence): the confirming test drew "
+                    f"N={self.n_samples} fresh i.i.d. states "
                     f"of the set at the tested level {lv} and saw {c['failures']} failures; "
                     f"{sol}. Exact binomial tails, P[Bin(N, eps_c={c['confirm_epsilon']:.6g}) <= "
                     f"{self.robust_k}] for a failing fraction above eps_c of the tested set"
