@@ -4,6 +4,10 @@ Importing the package registers the env ids ``hj_envs/Dubins3DAvoid-v0``,
 ``hj_envs/Dubins3DReach-v0``, ``hj_envs/MultiVehicleCollision-v0`` and ``hj_envs/RocketLanding-v0``.
 """
 
+from hj_envs.cpu import reproducible_matmul
+
+reproducible_matmul()  # before the first matmul: MKL's results then do not depend on threads
+
 from hj_envs.envs import ENV_PRESETS, ReachabilityEnv, ReachabilityVectorEnv, register_envs
 from hj_envs.integrators import euler_step, rk4_step, step, step_tensor
 from hj_envs.sets import Ball, Box, InputSet

@@ -9,6 +9,15 @@ cores that are idle *now* (from ``/proc/stat`` over a short window) and uses onl
 
 ``threads = 0`` everywhere in this project means "auto" (:func:`resolve_threads`); a positive
 number is taken as it is.
+
+Thread count and numbers: MKL's gemm splits a long inner dimension (a weight gradient sums over
+the batch) between threads, so by default its result depends on the thread count.
+:func:`reproducible_matmul` (called when ``hj_envs`` is imported) selects MKL's strict conditional
+numerical reproducibility (``MKL_CBWR=AUTO,STRICT``), under which gemm gives the same bits for any
+thread count (measured here: no loss of speed); with the ordered reductions of
+:mod:`training.losses` a training run then gives bit-identical weights with 1 or 2 threads, and a
+run resumed with another ``--threads`` matches an uninterrupted one. It takes effect only if MKL
+has not run a gemm yet in the process (and an explicit ``MKL_CBWR`` is left as it is).
 """
 
 from __future__ import annotations
@@ -16,7 +25,13 @@ from __future__ import annotations
 import os
 import time
 
-__all__ = ["auto_threads", "available_cores", "idle_cores", "resolve_threads", "set_threads"]
+__all__ = ["auto_threads", "available_cores", "idle_cores", "reproducible_matmul",
+           "resolve_threads", "set_threads"]
+
+
+def reproducible_matmul() -> None:
+    """Ask MKL for thread-count-independent results (see the module docstring)."""
+    os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 
 def available_cores() -> int:

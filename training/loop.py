@@ -49,6 +49,7 @@ from training.config import NON_SEMANTIC_FIELDS, TrainConfig
 from training.io import save_value_function, spec_equal
 from training.losses import boundary_loss, pde_loss
 from training.networks import Siren
+from training.ordered import ordered_mean
 from training.sampling import Sampler
 from training.value_function import InputEncoding, NeuralValueFunction
 
@@ -316,7 +317,7 @@ def train(
                     g_bc = torch.autograd.grad(bc, params, allow_unused=True)
                     g_bc = [torch.zeros_like(p) if g is None else g for p, g in zip(params, g_bc)]
                     top = max(g.abs().max() for g in g_pde)
-                    mean = torch.cat([g.abs().flatten() for g in g_bc]).mean()
+                    mean = ordered_mean(torch.cat([g.abs().flatten() for g in g_bc]))
                     if torch.isfinite(top) and torch.isfinite(mean) and mean > 0:
                         a = config.balance_alpha
                         balance = (1 - a) * balance + a * float(top / mean)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import torch
 
 from hj_envs.system import ControlAffineSystem
+from training.ordered import ordered_mean
 
 __all__ = ["boundary_loss", "hjb_residual", "pde_loss", "reduce"]
 
@@ -60,11 +61,12 @@ def hjb_residual(
 
 
 def reduce(r: torch.Tensor, norm: str = "l1") -> torch.Tensor:
-    """``mean |r|`` (``"l1"``, DeepReach's choice) or ``mean r^2`` (``"l2"``): ``[B] -> []``."""
+    """``mean |r|`` (``"l1"``, DeepReach's choice) or ``mean r^2`` (``"l2"``): ``[B] -> []``
+    (:func:`ordered_mean`, so the loss does not depend on the thread count)."""
     if norm == "l1":
-        return r.abs().mean()
+        return ordered_mean(r.abs())
     if norm == "l2":
-        return (r * r).mean()
+        return ordered_mean(r * r)
     raise ValueError(f"unknown loss norm {norm!r}; known: 'l1', 'l2'")
 
 

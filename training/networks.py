@@ -23,6 +23,8 @@ import math
 import torch
 from torch import nn
 
+from training.ordered import linear
+
 __all__ = ["Siren"]
 
 
@@ -91,8 +93,8 @@ class Siren(nn.Module):
                 h = torch.addmm(b, h, ws.t()).sin_()
             return self.out(h)
         for lin, w in zip(self.layers, self.omegas):
-            h = torch.sin(w * lin(h))
-        return self.out(h)
+            h = torch.sin(w * linear(h, lin))
+        return linear(h, self.out)
 
     def forward_with_input_gradient(self, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Output and input gradient of a scalar-output SIREN: ``[B, d_in] -> ([B], [B, d_in])``.
@@ -108,10 +110,10 @@ class Siren(nn.Module):
         h = e
         derivs: list[torch.Tensor] = []
         for lin, w in zip(self.layers, self.omegas):
-            z = w * lin(h)
+            z = w * linear(h, lin)
             h = torch.sin(z)
             derivs.append(w * torch.cos(z))
-        y = self.out(h).squeeze(-1)
+        y = linear(h, self.out).squeeze(-1)
         g = derivs[-1] * self.out.weight[0]  # [B, H]
         for k in range(len(self.layers) - 1, 0, -1):
             g = (g @ self.layers[k].weight) * derivs[k - 1]
