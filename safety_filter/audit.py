@@ -55,9 +55,8 @@ def verify_arguments(cert: dict) -> dict:
         kw["dt_tolerance"] = cert["dt_check"]["tolerance"]
         kw["dt_check_on"] = cert["dt_check"].get("sampled_from", "domain")
     params = inspect.signature(verify).parameters
-    method = cert.get("method")
-    if method is not None and "method" in params:
-        kw["method"] = method
+    if "method" in params:  # certificates from before the method field used the paper's
+        kw["method"] = cert.get("method") or "paper"
     sm = cert.get("sample_method")
     if sm == "given":
         kw["n_samples"] = cert["n_samples"]

@@ -194,9 +194,13 @@ class SafetyFilterWrapper(gym.Wrapper):
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, **kwargs):
         self._backup_elapsed = None
-        return self.env.reset(**kwargs)
+        out = self.env.reset(**kwargs)
+        self._reset_done = True
+        return out
 
     def step(self, action):
+        if not getattr(self, "_reset_done", False):
+            raise gym.error.ResetNeeded("SafetyFilterWrapper: call reset() before step()")
         base = self.env.unwrapped
         s = base.state.tolist()
         agent_action = np.asarray(action, dtype=np.float32)

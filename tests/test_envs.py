@@ -149,10 +149,21 @@ def test_action_mapping_and_bad_actions():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="finite"):
         env.step(np.array([np.nan], dtype=np.float32))
-    with pytest.raises(ValueError, match="entries"):
-        env.step(np.zeros(2, dtype=np.float32))
+    for bad in (np.zeros(2, dtype=np.float32), np.zeros((1, 1), dtype=np.float32), 0.5):
+        with pytest.raises(ValueError, match=r"shape \(1,\)"):
+            env.step(bad)
     with pytest.raises(ValueError, match="options"):
         env.reset(options={"state": [0.0, 0.0]})
+
+
+def test_reset_inside_the_failure_set_costs_one_and_ends_at_once():
+    env = gym.make("hj_envs/Dubins3DAvoid-v0")
+    _, info = env.reset(seed=0)
+    assert info["cost"] == 0.0 and info["failure"] is False
+    _, info = env.reset(options={"state": [0.1, 0.0, 0.0]})  # inside the obstacle (R = 0.25)
+    assert info["cost"] == 1.0 and info["failure"] is True
+    _, _, term, _, info = env.step(np.zeros(1, dtype=np.float32))
+    assert term and info["cost"] == 1.0
 
 
 def test_unknown_preset_and_bad_vector_args():

@@ -50,7 +50,9 @@ class ReachabilityEnv(gym.Env):
 
     ## Action space
     ``Box(-1, 1, (m,), float32)``, mapped affinely to the control bounds (e.g. ``[-1.1, 1.1]`` rad/s
-    of steering for Dubins3D). Out-of-range actions are clipped; NaN actions raise.
+    of steering for Dubins3D). Out-of-range actions are clipped to ``[-1, 1]`` (as the safety
+    filter clips an agent's action); an action of another shape than ``(m,)`` (a bare scalar or a
+    ``(1, m)`` array included) and a non-finite action raise ``ValueError``.
 
     ## Observation space
     The physical state (float32), e.g. ``(px, py, theta)``; angles in ``[-pi, pi)``.
@@ -64,7 +66,10 @@ class ReachabilityEnv(gym.Env):
     the obstacle; reach: out of the domain or the deadline missed), else ``0.0``.
 
     ## Starting state
-    Drawn by the task from ``self.np_random``; ``reset(options={"state": x})`` sets it instead.
+    Drawn by the task from ``self.np_random``; ``reset(options={"state": x})`` sets it instead. A
+    state given that way may lie in the failure set (to evaluate from anywhere): the reset's
+    ``info`` then has ``cost = 1.0`` and ``failure = True``, and the episode ends on its first step
+    (with ``terminate_on_failure``).
 
     ## Episode end
     Terminated on success, on leaving the domain, on failure (if ``terminate_on_failure``), and for
@@ -160,14 +165,17 @@ class ReachabilityEnv(gym.Env):
         self._progress = float(self.task.progress(self._s, FloatOps))
         if self.render_mode == "human":
             self.render()
-        return self._obs(), self._info()
+        failure = bool(self.task.failure(self._s, FloatOps))
+        return self._obs(), self._info(cost=1.0 if failure else 0.0, failure=failure)
 
     def control_of(self, action: np.ndarray) -> list[float]:
         """The physical control for an action in ``[-1, 1]^m`` (clipped; then projected onto the
         control set when it is not a box). Plain-float arithmetic: this is the env's hot path."""
-        a = np.asarray(action, dtype=np.float64).ravel().tolist()
-        if len(a) != self.system.control_dim:
-            raise ValueError(f"action must have {self.system.control_dim} entries, got {len(a)}")
+        arr = np.asarray(action, dtype=np.float64)
+        if arr.shape != (self.system.control_dim,):
+            raise ValueError(f"action must have shape ({self.system.control_dim},) like the action "
+                             f"space, got shape {arr.shape}")
+        a = arr.tolist()
         u = []
         for v, lo, span in zip(a, self._c_lo, self._c_span):
             if not math.isfinite(v):

@@ -62,8 +62,10 @@ def _filter_model(args: argparse.Namespace, preset: str | None):
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    if importlib.util.find_spec("stable_baselines3") is None:
-        raise CLIError("hjr rl needs stable-baselines3: pip install 'hj-envs[rl]'")
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        raise CLIError("hjr rl needs stable-baselines3: pip install 'hj-envs[rl]'") from None
     if args.timesteps < 1:
         raise CLIError(f"--timesteps must be >= 1, got {args.timesteps}")
     if args.margin < 0:
