@@ -5,8 +5,9 @@
   or ``sys.path``); its constructor arguments come from repeatable ``--param KEY=VALUE`` flags
   (values parsed as JSON where they parse, else taken as strings).
 * A **model** is a shipped name (``training/pretrained``, e.g. ``dubins3d-avoid``), a run
-  directory, a model ``.json`` / ``.safetensors``, a ground-truth ``.npz`` or a directory of a
-  published DeepReach network (``config.json`` + ``.pth``).
+  directory, a model ``.json`` / ``.safetensors``, a ground-truth ``.npz``, or a published
+  DeepReach network: its ``.pth`` (the three of the paper are recognised by their sha256) or a
+  directory with the ``.pth`` and a ``config.json`` (:func:`training.import_reference`).
 """
 
 from __future__ import annotations
@@ -134,7 +135,7 @@ def load_model(model: str, device: str = "cpu", system: ControlAffineSystem | No
         from hj_envs.ground_truth import load_ground_truth
 
         return load_ground_truth(p, system=system)
-    if p.is_dir() and (p / "config.json").exists() and any(p.glob("*.pth")):
+    if p.suffix == ".pth" or (p.is_dir() and any(p.glob("*.pth"))):
         from training import import_reference
 
         return import_reference(p, device=device)

@@ -28,7 +28,41 @@ from hj_envs.systems import make_system
 from training.networks import Siren
 from training.value_function import InputEncoding, NeuralValueFunction
 
-__all__ = ["import_reference", "reference_system"]
+__all__ = ["REFERENCE_CONFIGS", "import_reference", "reference_system"]
+
+#: configs of the three networks published with the paper (``runs/<name>/training/checkpoints/
+#: model_final.pth`` in the paper's code repository, sia-lab-git/deepreach-verification, MIT):
+#: dubins3d-avoid-expert, dubins3d-avoid-poor, dubins3d-reach-expert
+REFERENCE_CONFIGS = Path(__file__).parent / "reference_configs"
+
+
+def _locate(path: Path) -> tuple[Path, dict, str]:
+    """``(the .pth file, its config, where the config came from)`` for a reference path."""
+    if path.is_dir():
+        cfg_path = path / "config.json"
+        pths = sorted(path.glob("*.pth"))
+        if len(pths) != 1:
+            raise ValueError(f"{path}: expected exactly one .pth file, found "
+                             f"{[p.name for p in pths]}")
+        pth = pths[0]
+    elif path.suffix == ".pth" and path.is_file():
+        pth, cfg_path = path, path.parent / "config.json"
+    else:
+        raise FileNotFoundError(f"{path}: not a reference network (a .pth file or a directory "
+                                "with one)")
+    if cfg_path.is_file():
+        try:
+            return pth, json.loads(cfg_path.read_text()), str(cfg_path)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{cfg_path}: corrupt JSON ({e})") from None
+    sha = hashlib.sha256(pth.read_bytes()).hexdigest()
+    for known in sorted(REFERENCE_CONFIGS.glob("*.json")):
+        cfg = json.loads(known.read_text())
+        if cfg.get("sha256") == sha:
+            return pth, cfg, f"shipped config {known.stem}"
+    names = ", ".join(p.stem for p in sorted(REFERENCE_CONFIGS.glob("*.json")))
+    raise ValueError(f"{pth}: no config.json beside it and its sha256 {sha} is none of the "
+                     f"published networks ({names})")
 
 _LAYERS_RE = re.compile(r"^\s*\d+(\s*->\s*\d+)+\s*$")
 
@@ -58,24 +92,18 @@ def import_reference(
 ) -> NeuralValueFunction:
     """Load a reference network as a :class:`NeuralValueFunction`.
 
-    Verifies the ``.pth`` file's sha256 against ``config.json`` and, when ``check``, that every
-    ``check_points`` entry (``x``, ``tau`` -> ``V``) is reproduced to ``atol`` (else ``ValueError``).
+    ``directory``: a directory with one ``.pth`` and its ``config.json``, or a ``.pth`` file (or a
+    directory with only the ``.pth``) of one of the three published networks, whose config then
+    comes from :data:`REFERENCE_CONFIGS` (matched by the file's sha256). Verifies the ``.pth``
+    file's sha256 against the config and, when ``check``, that every ``check_points`` entry
+    (``x``, ``tau`` -> ``V``) is reproduced to ``atol`` (else ``ValueError``).
     """
-    d = Path(directory)
-    cfg_path = d / "config.json"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{d}: no config.json (not a reference network directory)")
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{cfg_path}: corrupt JSON ({e})") from None
-    pths = sorted(d.glob("*.pth"))
-    if len(pths) != 1:
-        raise ValueError(f"{d}: expected exactly one .pth file, found {[p.name for p in pths]}")
-    data = pths[0].read_bytes()
+    pth, cfg, where = _locate(Path(directory))
+    data = pth.read_bytes()
     sha = hashlib.sha256(data).hexdigest()
     if "sha256" in cfg and sha != cfg["sha256"]:
-        raise ValueError(f"{pths[0]}: sha256 {sha} does not match config.json's {cfg['sha256']}")
+        raise ValueError(f"{pth}: sha256 {sha} does not match {where}'s {cfg['sha256']}")
+    pths = [pth]
     try:
         sd = torch.load(pths[0], map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises several error types here
@@ -120,13 +148,13 @@ def import_reference(
     a = float(out["value_var"]) / float(out["value_normto"])
     vf = NeuralValueFunction(
         system, net, "vanilla", enc, output_scale=a, output_offset=float(out["value_mean"]),
-        metadata={"imported_from": str(d), "source": cfg.get("source"),
+        metadata={"imported_from": str(directory), "source": cfg.get("source"),
                   "source_sha256": sha, "training": cfg.get("training")},
     )
     if check:
         pts = cfg.get("check_points", [])
         if not pts:
-            raise ValueError(f"{cfg_path}: no check_points to verify the import against")
+            raise ValueError(f"{where}: no check_points to verify the import against")
         x = torch.tensor([p["x"] for p in pts], dtype=torch.float32, device=device)
         tau = torch.tensor([p["tau"] for p in pts], dtype=torch.float32, device=device)
         want = torch.tensor([p["V"] for p in pts], dtype=torch.float32, device=device)
@@ -134,6 +162,6 @@ def import_reference(
             got = vf.value(x, tau)
         err = (got - want).abs().max().item()
         if err > atol:
-            raise ValueError(f"{d}: imported network misses the check points by {err:.3g} > {atol}")
+            raise ValueError(f"{directory}: imported network misses the check points by {err:.3g} > {atol}")
         vf.metadata["check_points_max_error"] = err
     return vf
