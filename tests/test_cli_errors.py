@@ -123,3 +123,22 @@ def test_rl_picks_the_model_of_its_env(env, model, tmp_path, capsys):
         lines = (d / "episodes.csv").read_text().strip().splitlines()
         assert lines[0] == "episode,return,cost,length,interventions,success"
         assert len(lines) - 1 == r["episodes"] >= 1
+
+
+def test_every_option_of_every_command_has_help_text():
+    import argparse
+
+    from hjr.main import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    missing = []
+    for name, p in sub.choices.items():
+        for action in p._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            if not action.help:
+                missing.append(f"hjr {name} {'/'.join(action.option_strings) or action.dest}")
+    assert not missing, missing
+    assert set(sub.choices) >= {"list", "train", "import-reference", "verify", "audit", "keygen",
+                                "sign", "ground-truth", "plot", "demo", "rl"}

@@ -66,7 +66,9 @@ def test_resume_is_bit_identical(tmp_path):
         train(system, cfg.replace(lr=2e-3), tmp_path / "part", resume=True)
     with pytest.raises(ValueError, match="system"):
         train(hj_envs.make_system("dubins3d-reach"), cfg, tmp_path / "part", resume=True)
-    rest = train(system, cfg, tmp_path / "part", resume=True)
+    # settings that change how the run executes, never its numbers, may differ on resume
+    rest = train(system, cfg.replace(threads=2, progress=not cfg.progress,
+                                     checkpoint_every=7), tmp_path / "part", resume=True)
     assert rest.resumed_from == 17
     assert _same(_weights(full.value_function), _weights(rest.value_function))
     assert _losses(tmp_path / "full") == _losses(tmp_path / "part")

@@ -144,7 +144,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--times", type=int, default=21, help="stored tau slices in [0, T] (21)")
     p.add_argument("--horizon", type=float, default=None, help="T (default: the system's)")
     p.add_argument("--accuracy", default="very_high",
-                   choices=["low", "medium", "high", "very_high"])
+                   choices=["low", "medium", "high", "very_high"],
+                   help="hj_reachability's spatial accuracy (default very_high)")
     p.add_argument("--out", required=True, help="output .npz (the .json is written beside it)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_ground_truth)
@@ -169,7 +170,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--n", type=int, default=2000, help="trajectories per set (histogram)")
     q.add_argument("--n-trajectories", type=int, default=5, help="rocket trajectories per slice")
     q.add_argument("--dt", type=float, default=0.01, help="rollout step")
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--seed", type=int, default=0, help="seed of sampled states and trajectories")
     add_system_arguments(q)
     q.add_argument("--device", default="cpu", help="torch device (default cpu)")
     q.set_defaults(func=_cmd_plot)
