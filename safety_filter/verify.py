@@ -73,7 +73,8 @@ from safety_filter.shards import ShardOutcome, ShardTask, run_shard, shard_tasks
 
 __all__ = [
     "METHODS", "EmptyLevelSetError", "Executor", "Journal", "ShardOutcome", "ShardTask",
-    "VerificationResult", "derive_seed", "level_mask", "local_executor", "run_shard",
+    "VerificationResult", "derive_seed", "level_mask", "local_executor", "method_arguments",
+    "run_shard",
     "sample_level_set", "set_mask", "shard_tasks", "verify",
 ]
 
@@ -87,6 +88,21 @@ DEFAULT_MAX_ITERATIONS = {"paper": 20, "pilot": 8}
 _resolve_executor = resolve_executor
 _journaled = journaled
 _unused = (_values, check_value_function, _fmt)
+
+
+def method_arguments(cert) -> dict:
+    """The :func:`verify` keywords of a certificate's method (a certificate dict or a
+    :class:`VerificationResult`): ``method`` (``"paper"`` for certificates from before the field)
+    and, for ``"pilot"``, ``pilot_samples``, ``max_pilots``, ``slack`` and ``focus``; with the
+    rest of its record (seed, N, k, M, shard size, rollout settings) they repeat its run."""
+    get = cert.get if isinstance(cert, dict) else (lambda k, d=None: getattr(cert, k, d))
+    method = get("method") or "paper"
+    kw = {"method": method}
+    if method == "pilot":
+        c = get("confirm") or {}
+        kw.update(pilot_samples=int(c["pilot_samples"]), max_pilots=int(c["max_pilots"]),
+                  slack=float(c["slack"]), focus=float(c.get("focus", 0.0)))
+    return kw
 
 
 def _jsonable(d: dict) -> dict:

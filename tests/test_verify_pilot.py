@@ -134,3 +134,16 @@ def test_certificate_records_method_and_old_certificates_read_as_paper(tmp_path)
     old = load_certificate(certificate_path("dubins3d-avoid"))  # issued before the field
     assert old.method == "paper" and old.confirm is None and old.band is None
     assert "method 'paper'" in old.guarantee
+
+
+def test_method_arguments_repeat_the_run():
+    from safety_filter.verify import method_arguments
+
+    vf = _vf("reach", -0.1)
+    a = verify(vf, EPS, BETA, seed=9, pilot_samples=40, slack=0.2, focus=0.02, **FAST)
+    kw = method_arguments(a.to_dict())
+    assert kw == {"method": "pilot", "pilot_samples": 40, "max_pilots": 50,
+                  "slack": a.confirm["slack"], "focus": 0.02}
+    b = verify(vf, EPS, BETA, seed=9, **kw, **FAST)
+    assert b.delta == a.delta and len(b.history) == len(a.history)
+    assert method_arguments({"delta": 0.1}) == {"method": "paper"}
