@@ -249,12 +249,13 @@ def band_path(certificate_path: str | os.PathLike) -> Path:
     return p.with_name(p.stem + ".band.json")
 
 
-def shipped_band(name: str) -> dict | None:
-    """The band file of a shipped verified model (checked), or None when there is none."""
+def shipped_band(name: str, certificate: Mapping | None = None, vf=None) -> dict | None:
+    """The band file of a shipped verified model (checked; against ``certificate`` and ``vf``
+    when given, e.g. from ``load_verified(name)``), or None when there is none."""
     from safety_filter.pretrained import certificate_path  # noqa: PLC0415
 
     p = band_path(certificate_path(name))
-    return load_band(p) if p.is_file() else None
+    return load_band(p, certificate, vf) if p.is_file() else None
 
 
 def write_band(path: str | os.PathLike, certificate: Mapping, band: Mapping) -> dict:

@@ -163,3 +163,24 @@ def test_attach_band_goes_into_the_certificate(tmp_path):
     back = load_certificate(tmp_path / "c.json", vf)
     assert back.band["bound_at_delta"] == band["bound_at_delta"]
     assert "Band certificate" in back.guarantee
+
+
+@pytest.mark.parametrize("name", ["dubins3d-avoid", "dubins3d-reach", "multi-vehicle-collision",
+                                  "rocket-landing"])
+def test_shipped_band_files_bind_to_the_shipped_certificates(name):
+    from safety_filter.band import shipped_band
+    from safety_filter.pretrained import load_verified
+
+    vf, cert = load_verified(name)
+    rec = shipped_band(name, cert, vf)
+    band = rec["band"]
+    d = float(cert["delta"])
+    assert band["delta"] == d and band["status"] == "converged"
+    assert band["epsilon"] == cert["epsilon"] and band["beta"] == cert["beta"]
+    assert band["width"] == pytest.approx(band["margin"] + band["step_change"])
+    # a raised level lies inside the recovered set; an unraised one is delta-hat itself
+    sign = 1 if vf.system.mode == "avoid" else -1
+    assert sign * (band["filter_delta"] - d) > 0 if band["raised"] else band["filter_delta"] == d
+    assert band["bound_at_delta"] == pytest.approx(
+        clopper_pearson_upper(band["failures_at_delta"], band["samples"], band["beta"]))
+    assert "Band certificate" in band["statement"]
