@@ -11,6 +11,7 @@
 from safety_filter.band import attach_band, certify_band
 from safety_filter.certificate import SCHEMA_VERSION, load_certificate
 from safety_filter.episodes import EpisodeCertificate, certify_episodes
+from safety_filter.filter import FilterInfo, SafetyFilter
 from safety_filter.refined import RefinedResult, refined_verify
 from safety_filter.rollout import RolloutConfig, RolloutResult, check_dt, rollout
 from safety_filter.scenario import (
@@ -21,12 +22,14 @@ from safety_filter.scenario import (
     sample_count,
 )
 from safety_filter.validate import ValidationReport, validate
+from safety_filter.vector import VectorSafetyFilterWrapper
 from safety_filter.verify import EmptyLevelSetError, VerificationResult, verify
 from safety_filter.wrapper import SafetyFilterWrapper, delta_from_certificate
 
 __all__ = [
-    "SCHEMA_VERSION", "EmptyLevelSetError", "EpisodeCertificate", "RefinedResult",
-    "RolloutConfig", "RolloutResult", "SafetyFilterWrapper", "ValidationReport",
+    "SCHEMA_VERSION", "EmptyLevelSetError", "EpisodeCertificate", "FilterInfo", "RefinedResult",
+    "RolloutConfig", "RolloutResult", "SafetyFilter", "SafetyFilterWrapper", "ValidationReport",
+    "VectorSafetyFilterWrapper",
     "VerificationResult", "attach_band", "certify_band", "certify_episodes", "check_dt",
     "clopper_pearson_upper", "confirm_plan", "delta_from_certificate", "exact_sample_count",
     "load_certificate", "paper_sample_count", "refined_verify", "rollout", "sample_count",

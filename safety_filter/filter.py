@@ -1,0 +1,266 @@
+"""The batched safety-filter core: the switching rule of
+:class:`~safety_filter.wrapper.SafetyFilterWrapper` on ``B`` rows at once, with no Gymnasium in it.
+
+For each row ``i`` with state ``x_i`` (``[n]``), agent action ``a_i`` (``[m]``, in ``[-1, 1]``
+after clipping) and the env's step ``dt``:
+
+* look-ahead: ``x'_i = Phi(x_i, u(a_i))``, the env's integrator (``substeps`` steps of
+  ``dt / substeps``, zero-order hold) with ``u(a) = lo + (clip(a, -1, 1) + 1) / 2 * (hi - lo)``
+  (projected onto the control set when it is not a box);
+* value: ``v_i = V(x'_i, tau'_i)`` with ``tau'_i = T`` (avoid) or
+  ``tau'_i = clip(time_left_i - dt, 0, T)`` (reach): one batched query for all rows;
+* pass: avoid ``v_i > delta + margin``, reach ``v_i < delta - margin``; a row that passes applies
+  its agent action unchanged and drops its plan (``plan_elapsed_i = NaN``);
+* backup (rows that fail): avoid starts a plan at ``s = 0`` when the row has none, applies
+  ``u*(x_i, grad V(x_i, tau_i))`` with ``tau_i = max(T - s_i, 0)`` and then advances
+  ``s_i <- s_i + dt`` (the time-varying policy from the last state that passed); reach uses
+  ``tau_i = clip(time_left_i, 0, T)``. One batched value-and-gradient call for those rows only.
+  The control is mapped back to an action, ``clip(2 (u - lo) / (hi - lo) - 1, -1, 1)``.
+
+``delta`` is the certificate's level, or the band-specific level when the certificate (or the
+``band`` given) carries one, as the single-env wrapper chooses it.
+
+Numerics follow the single-env wrapper: the look-ahead runs in the dtype of ``states`` (pass
+float64 to match the env's Python floats), the value network sees ``float32`` states and times,
+actions are ``float32`` (the action space's dtype) and the action map runs in float64. The one
+difference left is the elementwise math library (torch's ``sin``/``cos`` against Python's
+``math``), which can differ in the last bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from hj_envs.integrators import INTEGRATORS
+from hj_envs.ops import TorchOps
+from hj_envs.system import ControlAffineSystem
+from hj_envs.value import ValueFunction
+
+__all__ = ["FilterInfo", "SafetyFilter", "filter_levels"]
+
+MODES = ("switch",)
+
+
+def filter_levels(value_function: ValueFunction, certificate: Any, band: Any = None
+                  ) -> tuple[float, float, float | None]:
+    """``(filter level, certified delta-hat, band level or None)``, chosen exactly as
+    :class:`~safety_filter.wrapper.SafetyFilterWrapper` chooses them: the certificate is checked
+    (integrity, certified, bound to ``value_function``), and a band level (``band``, or the
+    certificate's own ``band`` field when ``band`` is None; ``band=False`` ignores bands) replaces
+    delta-hat when it lies on the safe side of it (avoid ``>=``, reach ``<=``)."""
+    from safety_filter.wrapper import delta_from_certificate  # noqa: PLC0415
+
+    certified = delta_from_certificate(certificate, value_function)
+    level, band_level = certified, None
+    if band is not False:
+        from safety_filter.band import filter_level  # noqa: PLC0415
+
+        found = filter_level(certificate, band)
+        if found is not None:
+            avoid = value_function.system.mode == "avoid"
+            if (found < certified) if avoid else (found > certified):
+                raise ValueError(f"band level {found} lies outside the certified level "
+                                 f"{certified}: it belongs to another certificate")
+            level = band_level = float(found)
+    return level, certified, band_level
+
+
+@dataclass
+class FilterInfo:
+    """Per-row outcome of :meth:`SafetyFilter.filter` (all tensors on the states' device).
+
+    * ``active``: ``[B]`` bool, the backup control replaced the agent's action;
+    * ``lookahead_value``: ``[B]``, ``V`` at the state the agent's action leads to (value dtype);
+    * ``backup_tau``: ``[B]`` float64, the ``tau`` of the backup control, NaN where inactive;
+    * ``agent_action``: ``[B, m]`` float32, the agent's action as given (not clipped);
+    * ``applied_action``: ``[B, m]`` float32, the action to send to the env;
+    * ``plan_elapsed``: ``[B]`` float64, time into each row's backup plan after this step, NaN for
+      rows without a plan (pass it back on the next call).
+    """
+
+    active: torch.Tensor
+    lookahead_value: torch.Tensor
+    backup_tau: torch.Tensor
+    agent_action: torch.Tensor
+    applied_action: torch.Tensor
+    plan_elapsed: torch.Tensor
+
+
+class SafetyFilter:
+    """The switching safety filter on batches of states (module docstring for the rule).
+
+    Args:
+        value_function: a value function for the env's system (the value-function contract).
+        certificate: the verified level (see :func:`~safety_filter.wrapper.delta_from_certificate`);
+            a certificate of another model is refused.
+        margin: how far inside the level the look-ahead value must stay (value units, ``>= 0``).
+        mode: ``"switch"`` (the only mode so far).
+        band: as :class:`~safety_filter.wrapper.SafetyFilterWrapper`'s ``band``.
+        dt: the env's step (seconds); integrator, substeps: the env's integrator (``"rk4"`` or
+            ``"euler"``) and integration steps per env step. :meth:`for_env` reads all three
+            from an hj_envs env or vector env.
+    """
+
+    def __init__(self, value_function: ValueFunction, certificate: Any, margin: float = 0.0,
+                 mode: str = "switch", *, dt: float, integrator: str = "rk4", substeps: int = 1,
+                 band: Any = None):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if not np.isfinite(margin) or margin < 0:
+            raise ValueError(f"margin must be finite and >= 0, got {margin}")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {integrator!r}; known: {sorted(INTEGRATORS)}")
+        if int(substeps) < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        self.value_function = value_function
+        self.system: ControlAffineSystem = value_function.system
+        self.delta, self.certified_delta, self.band_delta = filter_levels(
+            value_function, certificate, band)
+        self.margin, self.mode = float(margin), mode
+        self.dt, self.substeps, self.integrator = float(dt), int(substeps), integrator
+        self._integrate = INTEGRATORS[integrator]
+        self._h = self.dt / self.substeps
+        lo, hi = self.system.control_set.bounds
+        self._lo, self._hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        self._is_box = type(self.system.control_set).__name__ == "Box"
+
+    @classmethod
+    def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
+                margin: float = 0.0, mode: str = "switch", band: Any = None) -> SafetyFilter:
+        """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
+        hj_envs env or vector env), after checking that ``value_function`` is for its system."""
+        base = env.unwrapped
+        for attr in ("system", "task", "integrator", "substeps"):
+            if not hasattr(base, attr):
+                raise TypeError(f"{type(base).__name__} is not an hj_envs reachability env "
+                                f"(no {attr!r}); the safety filter needs one underneath")
+        if not value_function.system.same_as(base.system):
+            raise ValueError(f"value function is for {value_function.system.spec()}, the env's "
+                             f"system is {base.system.spec()}")
+        return cls(value_function, certificate, margin, mode, dt=base.task.dt,
+                   integrator=base.integrator, substeps=base.substeps, band=band)
+
+    # ------------------------------------------------------------------ pieces
+    def control_of(self, actions: torch.Tensor) -> torch.Tensor:
+        """Physical controls ``[B, m]`` (float64) for actions ``[B, m]``: clip to ``[-1, 1]``, then
+        ``lo + (a + 1) / 2 * (hi - lo)`` (projected for non-box control sets, through NumPy)."""
+        a = actions.to(torch.float64).clamp(-1.0, 1.0)
+        lo = torch.as_tensor(self._lo, device=a.device)
+        span = torch.as_tensor(self._hi - self._lo, device=a.device)
+        u = lo + 0.5 * (a + 1.0) * span
+        if not self._is_box:
+            u = torch.as_tensor(self.system.control_set.project(u.cpu().numpy()),
+                                dtype=torch.float64, device=a.device)
+        return u
+
+    def lookahead(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """``Phi(x, u)``: one env step with the env's integrator, ``[B, n], [B, m] -> [B, n]``
+        in ``states``' dtype."""
+        s = list(states.unbind(-1))
+        u = list(controls.to(states.dtype).unbind(-1))
+        for _ in range(self.substeps):
+            s = self._integrate(self.system, s, u, self._h, TorchOps)
+        return torch.stack([c if isinstance(c, torch.Tensor) else torch.full_like(states[:, 0], c)
+                            for c in s], -1)
+
+    def passes(self, value: torch.Tensor) -> torch.Tensor:
+        """``[B]`` bool: avoid ``V > delta + margin``, reach ``V < delta - margin``."""
+        if self.system.mode == "avoid":
+            return value > self.delta + self.margin
+        return value < self.delta - self.margin
+
+    def safe_action(self, states: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
+        """``clip(2 (u* - lo) / (hi - lo) - 1, -1, 1)`` with ``u* = u*(x, grad V(x, tau))``:
+        ``[B, n], [B] | float -> [B, m]`` float32 (one value-and-gradient call)."""
+        x = states.to(torch.float32)
+        t = torch.as_tensor(tau, device=x.device).to(torch.float32)
+        with torch.no_grad():
+            _, grad = self.value_function.value_and_gradient(x, t)
+        u = self.system.optimal_control(x, grad).to(torch.float64)
+        lo = torch.as_tensor(self._lo, device=u.device)
+        hi = torch.as_tensor(self._hi, device=u.device)
+        return (2.0 * (u - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0).to(torch.float32)
+
+    def check_actions(self, actions: Any, batch: int) -> torch.Tensor:
+        """``actions`` as a float32 tensor ``[batch, m]``, or a ``ValueError``/``TypeError`` that
+        names what is wrong (shape, dtype, non-finite entries)."""
+        m = self.system.control_dim
+        if isinstance(actions, torch.Tensor):
+            dtype_ok = actions.dtype.is_floating_point or not (
+                actions.dtype.is_complex or actions.dtype == torch.bool)
+            kind = str(actions.dtype)
+        else:
+            arr = np.asarray(actions)
+            dtype_ok = arr.dtype.kind in "fiu"
+            kind = str(arr.dtype)
+            actions = torch.as_tensor(arr) if dtype_ok else None
+        if not dtype_ok:
+            raise TypeError(f"actions must be real numbers (a float array), got dtype {kind}")
+        if tuple(actions.shape) != (batch, m):
+            raise ValueError(f"actions must have shape ({batch}, {m}) (one {m}-D action per row), "
+                             f"got shape {tuple(actions.shape)}")
+        a = actions.to(torch.float32)
+        bad = ~torch.isfinite(a).all(dim=-1)
+        if bad.any():
+            rows = torch.nonzero(bad).flatten()[:5].tolist()
+            raise ValueError(f"actions must be finite: rows {rows} hold NaN or inf")
+        return a
+
+    # ------------------------------------------------------------------ the filter
+    def filter(self, states: torch.Tensor, actions: torch.Tensor, time_left: torch.Tensor | None
+               = None, plan_elapsed: torch.Tensor | None = None) -> tuple[torch.Tensor, FilterInfo]:
+        """Filter ``B`` rows: ``states [B, n]``, ``actions [B, m]``, ``time_left [B]`` (seconds to
+        each row's deadline; needed for reach, ignored for avoid), ``plan_elapsed [B]`` (from the
+        previous call's info; None or NaN: no plan). Returns ``(applied [B, m] float32, info)``."""
+        if not isinstance(states, torch.Tensor) or states.ndim != 2 \
+                or states.shape[1] != self.system.state_dim:
+            shape = tuple(states.shape) if hasattr(states, "shape") else type(states).__name__
+            raise ValueError(f"states must be a tensor [B, {self.system.state_dim}], got {shape}")
+        if not states.dtype.is_floating_point:
+            raise TypeError(f"states must be floating point, got {states.dtype}")
+        b, dev = states.shape[0], states.device
+        a = self.check_actions(actions, b).to(dev)
+        avoid = self.system.mode == "avoid"
+        horizon = float(self.system.horizon)
+        if avoid:
+            tau_next: torch.Tensor | float = horizon
+        else:
+            if time_left is None:
+                raise ValueError("a reach filter needs time_left [B] (seconds to the deadline)")
+            t_left = torch.as_tensor(time_left, dtype=torch.float64, device=dev)
+            if t_left.shape != (b,):
+                raise ValueError(f"time_left must have shape ({b},), got {tuple(t_left.shape)}")
+            tau_next = (t_left - self.dt).clamp(0.0, horizon)
+        if plan_elapsed is None:
+            elapsed = torch.full((b,), float("nan"), dtype=torch.float64, device=dev)
+        else:
+            elapsed = torch.as_tensor(plan_elapsed, dtype=torch.float64, device=dev)
+            if elapsed.shape != (b,):
+                raise ValueError(f"plan_elapsed must have shape ({b},), got {tuple(elapsed.shape)}")
+
+        nxt = self.lookahead(states, self.control_of(a))
+        with torch.no_grad():
+            value = self.value_function.value(nxt.to(torch.float32), tau_next)
+        active = ~self.passes(value)
+        started = torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
+        nan = torch.full_like(elapsed, float("nan"))
+        backup_tau = nan.clone()
+        applied = a.clone()
+        rows = torch.nonzero(active).flatten()
+        if rows.numel():
+            if avoid:
+                tau = (horizon - started[rows]).clamp(min=0.0)
+            else:
+                tau = t_left[rows].clamp(0.0, horizon)
+            backup_tau[rows] = tau
+            applied[rows] = self.safe_action(states[rows], tau)
+        new_elapsed = torch.where(active, started + self.dt, nan)
+        return applied, FilterInfo(active=active, lookahead_value=value, backup_tau=backup_tau,
+                                   agent_action=a, applied_action=applied,
+                                   plan_elapsed=new_elapsed)

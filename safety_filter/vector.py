@@ -1,0 +1,187 @@
+"""The safety filter on a native batched vector env: :class:`VectorSafetyFilterWrapper`.
+
+Every sub-env follows :class:`~safety_filter.wrapper.SafetyFilterWrapper`'s rule (the core,
+:class:`~safety_filter.filter.SafetyFilter`, runs all rows in one batch). The vector env resets an
+ended episode on the *next* step (``AutoresetMode.NEXT_STEP``) and ignores that step's action; on
+such a step the row's plan is dropped and the filter reports it inactive (its ``applied_action`` is
+the agent's action, which is what the env received and ignored; ``lookahead_value`` is NaN).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from hj_envs.value import ValueFunction
+from safety_filter.filter import FilterInfo, SafetyFilter
+
+__all__ = ["VectorSafetyFilterWrapper", "run_first_episodes", "vector_pursuit_policy"]
+
+INFO_KEYS = ("filter_active", "agent_action", "applied_action", "lookahead_value", "backup_tau")
+
+
+def _check_vector_env(env: Any) -> Any:
+    if not isinstance(env, gym.vector.VectorEnv):
+        raise TypeError(f"VectorSafetyFilterWrapper needs a gymnasium VectorEnv, got "
+                        f"{type(env).__name__}")
+    base = env.unwrapped
+    from hj_envs.envs.vector import ReachabilityVectorEnv  # noqa: PLC0415
+
+    if isinstance(base, ReachabilityVectorEnv):
+        return base
+    subs = getattr(base, "envs", None)
+    if subs is not None:
+        kinds = sorted({type(e.unwrapped).__name__ for e in subs})
+        if all(hasattr(e.unwrapped, "system") and hasattr(e.unwrapped, "task") for e in subs):
+            raise TypeError(
+                f"{type(base).__name__} of hj_envs envs is not supported: build the native batched "
+                "env with gym.make_vec(id, num_envs=N, vectorization_mode='vector_entry_point')")
+        raise TypeError(f"VectorSafetyFilterWrapper needs hj_envs envs; the sub-envs of this "
+                        f"{type(base).__name__} are {', '.join(kinds)}")
+    raise TypeError(f"VectorSafetyFilterWrapper needs an hj_envs ReachabilityVectorEnv "
+                    f"underneath, got {type(base).__name__}")
+
+
+class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
+    """Filter a :class:`hj_envs.ReachabilityVectorEnv`'s actions through a verified value function.
+
+    Args:
+        env: ``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`` (any
+            vector wrappers above it are fine as long as ``env.unwrapped`` is that env).
+        value_function, certificate, margin, band, mode: as for
+            :class:`~safety_filter.wrapper.SafetyFilterWrapper` (``mode``: see
+            :class:`~safety_filter.filter.SafetyFilter`); a certificate of another model is refused.
+
+    ``step(actions [N, m])`` returns the env's step with ``infos`` extended by arrays
+    ``filter_active [N]`` (bool), ``agent_action [N, m]`` and ``applied_action [N, m]`` (float32;
+    ``applied_action`` is exactly what the env received), ``lookahead_value [N]`` and
+    ``backup_tau [N]`` (float64, NaN where the single wrapper reports None / on autoreset steps),
+    each with its ``_``-prefixed mask. ``self.filter`` is the core; ``self.plan_elapsed`` the rows'
+    plans (NaN: none); ``interventions`` counts filtered row-steps.
+    """
+
+    def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
+                 margin: float = 0.0, band: Any = None, mode: str = "switch"):
+        base = _check_vector_env(env)
+        super().__init__(env)
+        self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band)
+        self.value_function = value_function
+        self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta
+        self.band_delta, self.margin = self.filter.band_delta, self.filter.margin
+        self.system, self._base = base.system, base
+        self.device = getattr(base, "device", torch.device("cpu"))
+        n = self.num_envs
+        self.plan_elapsed = torch.full((n,), float("nan"), dtype=torch.float64, device=self.device)
+        self._steps = np.zeros(n, dtype=np.int64)
+        self._autoreset = np.zeros(n, dtype=bool)
+        self._reset_done = False
+        self.interventions = 0
+        self.steps = 0
+
+    def _time_left(self) -> np.ndarray:
+        """Seconds to each row's deadline, as the single env's ``time_to_go`` (float64 ``[N]``)."""
+        task = self._base.task
+        if task.deadline_steps is None:
+            return np.full(self.num_envs, float(self.system.horizon))
+        return np.maximum(task.deadline_steps - self._steps, 0) * task.dt
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        out = self.env.reset(seed=seed, options=options)
+        self.plan_elapsed.fill_(float("nan"))
+        self._steps[:] = 0
+        self._autoreset[:] = False
+        self._reset_done = True
+        return out
+
+    def step(self, actions):
+        if not self._reset_done:
+            raise gym.error.ResetNeeded("VectorSafetyFilterWrapper: call reset() before step()")
+        n = self.num_envs
+        core = self.filter
+        agent = core.check_actions(actions, n).cpu()
+        resetting = self._autoreset.copy()
+        live = np.flatnonzero(~resetting)
+        applied = agent.clone()
+        active = np.zeros(n, dtype=bool)
+        value = np.full(n, np.nan)
+        backup_tau = np.full(n, np.nan)
+        self.plan_elapsed[torch.as_tensor(np.flatnonzero(resetting), device=self.device)] = (
+            float("nan"))
+        if live.size:
+            idx = torch.as_tensor(live, device=self.device)
+            states = torch.as_tensor(self._base.states[live], dtype=torch.float64,
+                                     device=self.device)
+            time_left = torch.as_tensor(self._time_left()[live], device=self.device)
+            out, info = core.filter(states, agent[live].to(self.device), time_left,
+                                    self.plan_elapsed[idx])
+            info: FilterInfo
+            applied[live] = out.cpu()
+            active[live] = info.active.cpu().numpy()
+            value[live] = info.lookahead_value.double().cpu().numpy()
+            backup_tau[live] = info.backup_tau.cpu().numpy()
+            self.plan_elapsed[idx] = info.plan_elapsed
+        applied_np = applied.numpy()
+        obs, reward, terminated, truncated, infos = self.env.step(applied_np)
+        self._steps += 1
+        self._steps[resetting] = 0
+        self._autoreset = np.asarray(terminated) | np.asarray(truncated)
+        self.steps += int(live.size)
+        self.interventions += int(active.sum())
+        infos = dict(infos)
+        extra = {"filter_active": active, "agent_action": agent.numpy(),
+                 "applied_action": applied_np.copy(), "lookahead_value": value,
+                 "backup_tau": backup_tau}
+        mask = np.ones(n, dtype=bool)
+        for key, val in extra.items():
+            infos[key] = val
+            infos["_" + key] = mask
+        return obs, reward, terminated, truncated, infos
+
+
+def vector_pursuit_policy(vector_env: gym.vector.VectorEnv, gain: float = 3.0):
+    """The demo's greedy agent (:func:`safety_filter.demo.pursuit_policy`) on a batch:
+    ``obs [N, n] -> actions [N, m]`` (float32), ``a = clip(gain * wrap(atan2(gy - y, gx - x) -
+    theta), -1, 1)`` for each Dubins car, computed in float64."""
+    base = vector_env.unwrapped
+    goals = [(gx, gy) for gx, gy, _ in base.task.goals()]
+    cars = {"dubins3d": [(0, 1, 2)],
+            "multi-vehicle-collision": [(0, 1, 6), (2, 3, 7), (4, 5, 8)]}.get(base.system.name)
+    if cars is None:
+        raise ValueError(f"no pursuit agent for {base.system.name!r}")
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        o = np.asarray(obs, dtype=np.float64)
+        out = []
+        for (ix, iy, ith), (gx, gy) in zip(cars, goals):
+            err = np.arctan2(gy - o[:, iy], gx - o[:, ix]) - o[:, ith]
+            err = np.mod(err + np.pi, 2 * np.pi) - np.pi
+            out.append(np.clip(gain * err, -1.0, 1.0))
+        return np.stack(out, -1).astype(np.float32)
+
+    return act
+
+
+def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> dict:
+    """Run every row of ``vector_env`` (reset with ``seed``: row ``i`` from ``seed + i``) to the end
+    of its first episode under ``policy(obs [N, n]) -> [N, m]``. Returns counts over the ``N``
+    episodes: ``failures`` (``cost > 0`` on some step), ``successes``, ``steps`` (env steps run),
+    and, behind a filter, ``interventions`` (filtered row-steps within first episodes)."""
+    n = vector_env.num_envs
+    obs, _ = vector_env.reset(seed=seed)
+    alive = np.ones(n, dtype=bool)
+    failed = np.zeros(n, dtype=bool)
+    succeeded = np.zeros(n, dtype=bool)
+    interventions = steps = 0
+    while alive.any():
+        obs, _, term, trunc, info = vector_env.step(policy(obs))
+        steps += 1
+        failed |= alive & (np.asarray(info["cost"]) > 0)
+        succeeded |= alive & np.asarray(info.get("success", np.zeros(n, dtype=bool)))
+        if "filter_active" in info:
+            interventions += int((alive & info["filter_active"]).sum())
+        alive &= ~(np.asarray(term) | np.asarray(trunc))
+    return {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
+            "steps": steps, "interventions": interventions}
