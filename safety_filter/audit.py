@@ -4,13 +4,20 @@ A certificate stores everything that makes its run deterministic: seed, N (and h
 k, M, shard size, rollout settings, dt-check size, dtype and device. :func:`audit` rebuilds those
 arguments (:func:`verify_arguments`), runs :func:`safety_filter.verify.verify` again on the model,
 and compares delta-hat, the status and every iteration's level, sample count and failure count
-(and the dt check's flags). Floats are compared exactly: the same seed on the same device gives
-the same numbers (DESIGN.md, randomness).
+(and the dt check's flags).
+
+Counts (samples, failures, the status) must agree exactly. Levels and delta-hat are float32 values
+of the network at the failing states: on the issuing machine's arithmetic they reproduce bit for
+bit, but another CPU kernel (another CPU type, or MKL's reproducible mode, which ``hj_envs``
+selects, against a certificate issued without it) rounds differently in the last digits. An audit
+whose counts all agree and whose levels differ by at most ``rtol * (1 + |level|)`` therefore passes
+as *reproduced up to float rounding* and says by how much; ``exact=True`` requires the bits.
 """
 
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,12 +34,21 @@ class AuditReport:
     audited_delta: float = float("nan")
     iterations: int = 0
     seconds: float = 0.0
+    exact: bool = False
+    max_level_difference: float = 0.0
+    rounding: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        if self.matches:
+        if self.matches and self.exact:
             return (f"audit passed: delta_hat {self.audited_delta!r} and all {self.iterations} "
                     f"iterations' levels and failure counts reproduced exactly "
                     f"({self.seconds:.1f} s)")
+        if self.matches:
+            return (f"audit passed up to float rounding: all {self.iterations} iterations' sample "
+                    f"and failure counts reproduced exactly; levels differ by at most "
+                    f"{self.max_level_difference:.3g} (delta_hat {self.recorded_delta!r} issued, "
+                    f"{self.audited_delta!r} now: this machine's float32 kernels round "
+                    f"differently) ({self.seconds:.1f} s)")
         return "audit FAILED: " + "; ".join(self.differences)
 
 
@@ -71,8 +87,10 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def audit(cert: dict, vf, progress: bool = False, executor: str = "local") -> AuditReport:
-    """Re-run ``cert``'s verification on ``vf`` (which it must be bound to) and compare."""
+def audit(cert: dict, vf, progress: bool = False, executor: str = "local", exact: bool = False,
+          rtol: float = 1e-5) -> AuditReport:
+    """Re-run ``cert``'s verification on ``vf`` (which it must be bound to) and compare (see the
+    module docstring for ``exact`` and ``rtol``)."""
     from safety_filter.certificate import _dec, check_binding
     from safety_filter.verify import verify
 
@@ -81,15 +99,33 @@ def audit(cert: dict, vf, progress: bool = False, executor: str = "local") -> Au
     kw = verify_arguments(cert)
     res = verify(vf, progress=progress, executor=executor, **kw)
     diffs: list[str] = []
-    for name, now in (("delta", res.delta), ("status", res.status),
-                      ("n_samples", res.n_samples), ("final_failures", res.final_failures)):
+    rounding: list[str] = []
+    worst = 0.0
+
+    def level(name: str, a: Any, b: Any) -> None:
+        nonlocal worst
+        if _same(a, b):
+            return
+        msg = f"{name}: certificate {a!r}, audit {b!r}"
+        if (not exact and isinstance(a, float) and isinstance(b, float) and math.isfinite(a)
+                and math.isfinite(b) and abs(a - b) <= rtol * (1.0 + abs(a))):
+            worst = max(worst, abs(a - b))
+            rounding.append(msg)
+        else:
+            diffs.append(msg)
+
+    level("delta", cert["delta"], res.delta)
+    for name, now in (("status", res.status), ("n_samples", res.n_samples),
+                      ("final_failures", res.final_failures)):
         if not _same(cert[name], now):
             diffs.append(f"{name}: certificate {cert[name]!r}, audit {now!r}")
     rec, new = cert["history"], res.history
     if len(rec) != len(new):
         diffs.append(f"iterations: certificate {len(rec)}, audit {len(new)}")
     for i, (a, b) in enumerate(zip(rec, new)):
-        for key in ("level", "samples", "failures"):
+        if "level" in a:
+            level(f"iteration {i} level", a["level"], b.get("level"))
+        for key in ("samples", "failures"):
             if key in a and not _same(a[key], b.get(key)):
                 diffs.append(f"iteration {i} {key}: certificate {a[key]!r}, audit {b.get(key)!r}")
     if cert.get("dt_check") and res.dt_check:
@@ -98,4 +134,6 @@ def audit(cert: dict, vf, progress: bool = False, executor: str = "local") -> Au
                 diffs.append(f"dt check {key}: certificate {cert['dt_check'].get(key)}, audit "
                              f"{res.dt_check.get(key)}")
     return AuditReport(matches=not diffs, differences=diffs, recorded_delta=cert["delta"],
-                       audited_delta=res.delta, iterations=len(new), seconds=res.elapsed_s)
+                       audited_delta=res.delta, iterations=len(new), seconds=res.elapsed_s,
+                       exact=not diffs and not rounding, max_level_difference=worst,
+                       rounding=rounding)

@@ -88,7 +88,7 @@ def test_verify_sign_then_audit_reproduces_and_catches_a_forgery(tmp_path, capsy
     assert main(["audit", str(cert), "--model", "dubins3d-avoid", "--public-key", str(pub),
                  "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "signature valid" in out and "audit passed" in out
+    assert "signature valid" in out and "audit passed: delta_hat" in out  # bit-exact
     # a consistent forgery (re-sealed, another seed claimed): the re-run shows what differs
     raw = json.loads(cert.read_text())
     raw["seed"] = raw["seed"] + 1
@@ -129,3 +129,27 @@ def test_a_mid_run_checkpoint_is_recorded_and_warned(tmp_path, capsys):
     assert rc in (0, 1)
     assert json.loads(cert.read_text())["extra"]["training_state"] == {
         "step": 20, "total_steps": 40, "complete": False}
+
+
+def test_audit_separates_float_rounding_from_real_differences():
+    from hj_envs.systems import SingleIntegrator, analytic_value_function
+    from hj_envs.value import ShiftedValueFunction
+    from safety_filter import RolloutConfig, verify
+    from safety_filter.audit import audit
+
+    vf = ShiftedValueFunction(analytic_value_function(SingleIntegrator(mode="avoid",
+                                                                       horizon=0.5)), 0.05)
+    res = verify(vf, 0.1, 0.01, seed=3, rollout_config=RolloutConfig(dt=0.05), progress=False,
+                 dt_check_samples=0)
+    cert = res.to_dict()
+    assert audit(cert, vf).exact
+    nudged = json.loads(json.dumps(cert))
+    nudged["delta"] = cert["delta"] * (1 + 1e-7)  # a last-digits difference, as another CPU gives
+    rep = audit(nudged, vf)
+    assert rep.matches and not rep.exact and 0 < rep.max_level_difference < 1e-6
+    assert "up to float rounding" in rep.summary()
+    assert not audit(nudged, vf, exact=True).matches
+    wrong = json.loads(json.dumps(cert))
+    wrong["history"][0]["failures"] += 1
+    rep = audit(wrong, vf)
+    assert not rep.matches and "iteration 0 failures" in rep.summary()

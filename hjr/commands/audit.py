@@ -6,8 +6,10 @@
 First the certificate's integrity (an edited field is named), its signature (against
 ``--public-key``; for shipped certificates the project's key) and its binding to ``MODEL``; then
 the recorded run (seed, N, k, M, shard size, rollout settings, dtype, device) is repeated and
-delta-hat, the status and every iteration's level and failure count must agree exactly. Exit 0
-when everything agrees, 1 when the re-run differs, 2 when the certificate is refused.
+the status and every iteration's sample and failure count must agree exactly, and delta-hat and
+every level exactly or (without ``--exact``) up to float32 rounding, which the output reports
+(another CPU's kernels round the network's last digits differently). Exit 0 when everything agrees,
+1 when the re-run differs, 2 when the certificate is refused.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def _cmd_audit(args: argparse.Namespace) -> int:
           + f", bound to {model}")
     if args.no_rerun:
         return 0
-    report = audit(cert, vf, progress=not args.quiet)
+    report = audit(cert, vf, progress=not args.quiet, exact=args.exact)
     print(report.summary())
     if not report.matches:
         print(f"hjr audit: {cert_path} is not reproduced", file=sys.stderr)
@@ -62,6 +64,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "shipped project key)")
     p.add_argument("--no-rerun", action="store_true",
                    help="only check integrity, signature and binding")
+    p.add_argument("--exact", action="store_true",
+                   help="require bit-identical levels (the issuing machine's arithmetic)")
     p.add_argument("--device", default="cpu", help="torch device of the re-run (default cpu)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: auto)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
