@@ -168,20 +168,33 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> d
     """Run every row of ``vector_env`` (reset with ``seed``: row ``i`` from ``seed + i``) to the end
     of its first episode under ``policy(obs [N, n]) -> [N, m]``. Returns counts over the ``N``
     episodes: ``failures`` (``cost > 0`` on some step), ``successes``, ``steps`` (env steps run),
-    and, behind a filter, ``interventions`` (filtered row-steps within first episodes)."""
+    and, behind a filter, ``interventions`` (filtered row-steps within first episodes); and per
+    failed row (by row index): ``failed_rows``, ``failure_step`` (0-based), ``start_states``
+    (``[k, n]`` list) and, behind a filter, ``backup_tau_at_failure`` (NaN: the agent's action
+    had passed; 0: the backup plan had run its full horizon)."""
     n = vector_env.num_envs
     obs, _ = vector_env.reset(seed=seed)
+    starts = np.asarray(vector_env.unwrapped.states)
+    when = np.full(n, -1, dtype=np.int64)
+    tau_at = np.full(n, np.nan)
     alive = np.ones(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     succeeded = np.zeros(n, dtype=bool)
     interventions = steps = 0
     while alive.any():
         obs, _, term, trunc, info = vector_env.step(policy(obs))
+        new = alive & ~failed & (np.asarray(info["cost"]) > 0)
+        when[new] = steps
+        if "backup_tau" in info:
+            tau_at[new] = np.asarray(info["backup_tau"])[new]
         steps += 1
-        failed |= alive & (np.asarray(info["cost"]) > 0)
+        failed |= new
         succeeded |= alive & np.asarray(info.get("success", np.zeros(n, dtype=bool)))
         if "filter_active" in info:
             interventions += int((alive & info["filter_active"]).sum())
         alive &= ~(np.asarray(term) | np.asarray(trunc))
+    rows = np.flatnonzero(failed)
     return {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
-            "steps": steps, "interventions": interventions}
+            "steps": steps, "interventions": interventions, "failed_rows": rows.tolist(),
+            "failure_step": when[rows].tolist(), "start_states": starts[rows].tolist(),
+            "backup_tau_at_failure": tau_at[rows].tolist()}

@@ -192,7 +192,8 @@ def test_core_on_given_states_matches_wrapper(verified):
 @pytest.mark.parametrize("name", ["dubins3d-avoid", "multi-vehicle-collision"])
 def test_pursuit_agent_256_episodes(verified, name):
     """The demo's greedy agent, 256 parallel episodes (demo margin 0.02): no collision behind the
-    filter, the majority collide without it."""
+    filter, the majority collide without it. (At 4,096 episodes the 9-D model shows 6 collisions,
+    the same seeds and steps as the single wrapper: benchmarks/vector_filter_demo.py.)"""
     vf, cert = verified(name)
 
     def make():
