@@ -25,6 +25,18 @@ float64 to match the env's Python floats), the value network sees ``float32`` st
 actions are ``float32`` (the action space's dtype) and the action map runs in float64. The one
 difference left is the elementwise math library (torch's ``sin``/``cos`` against Python's
 ``math``), which can differ in the last bit.
+
+Not yet done (issue 9): :class:`~safety_filter.wrapper.SafetyFilterWrapper` still carries its own
+copy of the rule. Making it a shell over this core takes: build ``SafetyFilter.for_env(env, ...)``
+in its ``__init__`` (keeping ``delta``/``certified_delta``/``band_delta``/``margin`` attributes);
+in ``step`` call ``filter(state[None] (float64), action[None], [time_to_go], [elapsed])`` and keep
+``_backup_elapsed`` as the returned ``plan_elapsed`` (NaN <-> None); keep ``safe_action(state,
+tau)`` as a call to :meth:`SafetyFilter.safe_action`; move :func:`delta_from_certificate` here so
+the core imports no Gymnasium (it now imports it lazily from ``wrapper.py``); add
+``info["applied_action"]`` (DESIGN.md lists it, the single wrapper does not set it yet); and
+profile the single-env step (the wrapper integrates the look-ahead on Python floats, ~50x faster
+than tiny tensors, :mod:`hj_envs.ops`), whose speed a tensor core would cost unless it keeps a
+float path for ``B = 1``. ``tests/test_vector_filter.py`` pins the equality either way.
 """
 
 from __future__ import annotations
