@@ -70,9 +70,10 @@ def verify_arguments(cert: dict) -> dict:
     if cert.get("dt_check"):
         kw["dt_tolerance"] = cert["dt_check"]["tolerance"]
         kw["dt_check_on"] = cert["dt_check"].get("sampled_from", "domain")
+    from safety_filter.verify import method_arguments
+
     params = inspect.signature(verify).parameters
-    if "method" in params:  # certificates from before the method field used the paper's
-        kw["method"] = cert.get("method") or "paper"
+    kw.update(method_arguments(cert))  # "paper" for certificates from before the method field
     sm = cert.get("sample_method")
     if sm == "given":
         kw["n_samples"] = cert["n_samples"]

@@ -44,10 +44,20 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     raw_env = gym.make(env_id)
     policy = pursuit_policy(raw_env)
     raw = run_episodes(raw_env, policy, args.episodes, args.seed)
-    safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin)
+    band = False
+    if args.band:
+        from safety_filter.band import shipped_band
+
+        band = (shipped_band(args.model, certificate, vf) or {}).get("band") or False
+    safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
+                                   band=band)
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
     print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}..")
-    print(f"certified level delta = {safe_env.delta:+.4f}  ({certificate.get('guarantee', '')})")
+    print(f"certified level delta = {certificate['delta']:+.4f}  "
+          f"({certificate.get('guarantee', '')})")
+    if band:
+        print(f"band certificate: the filter switches at {safe_env.delta:+.4f} "
+              f"(band-specific level; --no-band for the certified level)")
     print(f"{'':22s}{'failure rate':>14s}{'success rate':>14s}{'mean return':>13s}"
           f"{'interventions':>15s}")
     for name, st in (("greedy", raw), ("greedy + filter", filtered)):
@@ -78,6 +88,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes per agent (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
+    p.add_argument("--band", action=argparse.BooleanOptionalAction, default=True,
+                   help="use the shipped band certificate's level inside the band where it "
+                        "raised it (default on)")
     p.add_argument("--out", default="demo.png", help="PNG of the paths ('' for none)")
     p.add_argument("--certify-episodes", type=float, default=0.0, metavar="EPSILON",
                    help="also bound the filtered agent's episode failure probability by "

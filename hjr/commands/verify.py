@@ -27,6 +27,12 @@ def _check_args(args: argparse.Namespace) -> None:
         v = getattr(args, name)
         if not 0 < v < 1:
             raise CLIError(f"--{name} must be in (0, 1), got {v:g}")
+    if args.band and args.refined:
+        raise CLIError("--band applies to the uniform correction; drop --refined or --band")
+    if args.band_width is not None and args.band_width <= 0:
+        raise CLIError(f"--band-width must be > 0, got {args.band_width:g}")
+    if args.band_epsilon is not None and not 0 < args.band_epsilon < 1:
+        raise CLIError(f"--band-epsilon must be in (0, 1), got {args.band_epsilon:g}")
     if args.threads < 0:
         raise CLIError(f"--threads must be >= 0 (0: auto), got {args.threads}")
     if args.sign:
@@ -59,9 +65,10 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if args.refined:
         return _refined(args, vf, config, executor)
     try:
-        result = verify(vf, args.epsilon, args.beta, args.seed, n_samples=args.n_samples,
-                        exact_n=args.exact_n, robust_k=args.robust_k,
-                        max_iterations=args.max_iterations, rollout_config=config,
+        result = verify(vf, args.epsilon, args.beta, args.seed, method=args.method,
+                        n_samples=args.n_samples, exact_n=args.exact_n, robust_k=args.robust_k,
+                        max_iterations=args.max_iterations, pilot_samples=args.pilot_samples,
+                        slack=args.slack, focus=args.focus, rollout_config=config,
                         shard_size=args.shard_size, executor=executor,
                         dt_check_samples=args.dt_check_samples, device=args.device,
                         progress=not args.quiet, journal=args.journal)
@@ -71,6 +78,12 @@ def _cmd_verify(args: argparse.Namespace) -> int:
                   "command to resume", file=sys.stderr)
         raise
     result.extra["training_state"] = state
+    if args.band and result.certified:
+        from safety_filter.band import attach_band
+
+        attach_band(result, vf, margin=args.band_margin, width=args.band_width,
+                    epsilon=args.band_epsilon, executor=executor, shard_size=args.shard_size,
+                    device=args.device, progress=not args.quiet)
     print(result.summary())
     if args.validate and result.certified:
         report = validate(vf, result, args.validate, args.seed, device=args.device,
@@ -93,7 +106,8 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
                          n_train=args.refined_train, target=args.refined_target,
                          rollout_config=config,
                          n_samples=args.n_samples, exact_n=args.exact_n, robust_k=args.robust_k,
-                         max_iterations=args.max_iterations, shard_size=args.shard_size,
+                         method=args.method, max_iterations=args.max_iterations,
+                         shard_size=args.shard_size,
                          executor=executor, dt_check_samples=args.dt_check_samples,
                          device=args.device, progress=not args.quiet)
     print("uniform correction:\n" + res.uniform.summary())
@@ -124,6 +138,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shipped model name, run directory, model file, ground-truth .npz or "
                         "reference directory")
     add_system_arguments(p)
+    p.add_argument("--method", default="pilot", choices=("pilot", "paper"),
+                   help="pilot (default): small pilot tests locate the level, one full test "
+                        "confirms it; paper: Algorithm 1 as published (full N every iteration)")
     p.add_argument("--epsilon", type=float, default=1e-3, help="violation level (default 1e-3)")
     p.add_argument("--beta", type=float, default=1e-16, help="confidence parameter (1e-16)")
     p.add_argument("--seed", type=int, default=0, help="run seed")
@@ -132,7 +149,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robust-k", type=int, default=0, metavar="K",
                    help="accept up to K failures in the final sample")
     p.add_argument("--n-samples", type=int, default=None, help="override N (checked)")
-    p.add_argument("--max-iterations", type=int, default=20, help="M (default 20)")
+    p.add_argument("--max-iterations", type=int, default=None,
+                   help="M, the tests counted in the union bound (default: paper 20, pilot 8)")
+    p.add_argument("--pilot-samples", type=int, default=None,
+                   help="states per pilot test (pilot method; default max(64, N/16))")
+    p.add_argument("--slack", type=float, default=0.01,
+                   help="pilot method: eta, the volume fraction the confirming test may move "
+                        "the level across (default 0.01)")
+    p.add_argument("--focus", type=float, default=0.005,
+                   help="pilot method: volume fraction of the band just above the level that "
+                        "focused pilots sample (default 0.005; 0: off)")
+    p.add_argument("--band", action="store_true",
+                   help="also certify the band where the filter switches "
+                        "{delta < V <= delta + w} (avoid; mirrored for reach)")
+    p.add_argument("--band-margin", type=float, default=0.02,
+                   help="the filter margin the band is sized for (default 0.02)")
+    p.add_argument("--band-width", type=float, default=None,
+                   help="band width w (default: margin + the largest one-step value change)")
+    p.add_argument("--band-epsilon", type=float, default=None,
+                   help="the band's violation level (default: --epsilon)")
     p.add_argument("--dt", type=float, default=0.0025, help="rollout step (default 0.0025)")
     p.add_argument("--integrator", default="euler", choices=("euler", "rk4"),
                    help="rollout integrator (default euler)")
