@@ -25,9 +25,12 @@ if a plan runs its full horizon without the agent's action passing, ``tau`` stay
 policy of ``l`` itself) and ``info["backup_tau"] == 0`` reports that the guarantee has expired.
 
 The margin absorbs the look-ahead's discretisation. ``info`` gains ``filter_active`` (bool),
-``agent_action``, ``lookahead_value`` (``V`` at the state the agent's action leads to: the new state
-itself whenever the filter let the action pass) and ``backup_tau`` (the ``tau`` of the safe control
-applied, None when the agent's action passed).
+``agent_action`` (the agent's action as given, float32 ``[m]``), ``applied_action`` (float32
+``[m]``: exactly the action the env below received, on every step), ``lookahead_value`` (``V`` at
+the state the agent's action leads to: the new state itself whenever the filter let the action
+pass) and ``backup_tau`` (the ``tau`` of the safe control applied, None when the agent's action
+passed): the keys of :class:`~safety_filter.vector.VectorSafetyFilterWrapper` and
+:class:`~safety_filter.sb3.NativeVecEnv`.
 """
 
 from __future__ import annotations
@@ -217,9 +220,10 @@ class SafetyFilterWrapper(gym.Wrapper):
         else:
             self._backup_elapsed = None
             applied = agent_action
+        applied = np.array(applied, dtype=np.float32, copy=True)
         obs, reward, terminated, truncated, info = self.env.step(applied)
         self.steps += 1
         self.interventions += int(active)
         info = dict(info, filter_active=active, agent_action=agent_action,
-                    lookahead_value=value, backup_tau=backup_tau)
+                    applied_action=applied.copy(), lookahead_value=value, backup_tau=backup_tau)
         return obs, reward, terminated, truncated, info

@@ -106,12 +106,24 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         self._steps[rows] = 0
         self._autoreset[rows] = False
 
+    def reset_rows(self, rows: np.ndarray | list[int]) -> np.ndarray:
+        """Reset the sub-envs ``rows`` now (each from its own generator, continuing its stream) and
+        clear their pending autoreset; returns their new observations ``[len(rows), n]`` (float32).
+        For same-step autoreset (stable-baselines3's ``VecEnv``, :mod:`safety_filter.sb3`)."""
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if rows.size and (rows.min() < 0 or rows.max() >= self.num_envs):
+            raise ValueError(f"rows must lie in [0, {self.num_envs}), got {rows.tolist()}")
+        if rows.size:
+            self._reset_rows(rows)
+        return self._obs()[rows]
+
     def _obs(self) -> np.ndarray:
         return self._x.to(torch.float32).cpu().numpy()
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=seed if isinstance(seed, (int, np.integer)) or seed is None
+                      else int(seed[0]))
         n = self.num_envs
         if seed is not None:
             seeds = [seed + i for i in range(n)] if isinstance(seed, int) else list(seed)
