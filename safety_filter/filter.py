@@ -49,12 +49,19 @@ import torch
 
 from hj_envs.integrators import INTEGRATORS
 from hj_envs.ops import TorchOps
-from hj_envs.system import ControlAffineSystem
+from hj_envs.system import ControlAffineSystem, _stack
 from hj_envs.value import ValueFunction
+from safety_filter.projection import project_halfspace_box
 
-__all__ = ["FilterInfo", "SafetyFilter", "filter_levels"]
+__all__ = ["DEFAULT_GAMMA_DT", "FilterInfo", "MARGIN_SAMPLES", "MODES", "SafetyFilter",
+           "filter_levels"]
 
-MODES = ("switch",)
+MODES = ("switch", "smooth")
+#: samples of the recovered set behind the derived default margin (:meth:`SafetyFilter.default_margin`)
+MARGIN_SAMPLES = 4096
+#: smooth mode's default ``gamma * dt`` (``gamma = DEFAULT_GAMMA_DT / dt``)
+DEFAULT_GAMMA_DT = 0.25
+
 
 
 def filter_levels(value_function: ValueFunction, certificate: Any, band: Any = None
@@ -91,7 +98,16 @@ class FilterInfo:
     * ``agent_action``: ``[B, m]`` float32, the agent's action as given (not clipped);
     * ``applied_action``: ``[B, m]`` float32, the action to send to the env;
     * ``plan_elapsed``: ``[B]`` float64, time into each row's backup plan after this step, NaN for
-      rows without a plan (pass it back on the next call).
+      rows without a plan (pass it back on the next call);
+    * ``fallback``: ``[B]`` bool, the backup control (the switching rule's optimal control) was
+      applied; in ``"switch"`` mode the same as ``active``; in ``"smooth"`` mode the rows whose
+      barrier condition no action in the box met (``infeasible``) or whose projected action failed
+      the look-ahead check;
+    * ``infeasible``: ``[B]`` bool, ``"smooth"`` only: no action in the box meets the barrier
+      condition (all False in ``"switch"`` mode).
+
+    ``active`` is ``True`` wherever the filter changed the agent's action: the backup in
+    ``"switch"`` mode; the projection or the backup in ``"smooth"`` mode.
     """
 
     active: torch.Tensor
@@ -100,51 +116,142 @@ class FilterInfo:
     agent_action: torch.Tensor
     applied_action: torch.Tensor
     plan_elapsed: torch.Tensor
+    fallback: torch.Tensor
+    infeasible: torch.Tensor
 
 
 class SafetyFilter:
-    """The switching safety filter on batches of states (module docstring for the rule).
+    """The safety filter on batches of states, in two modes.
+
+    **switch** (least restrictive; module docstring for the rule): the agent's action passes
+    unchanged while its one-step look-ahead stays inside the filter's level by ``margin``;
+    otherwise the backup plan runs. What it guarantees: every applied action either keeps the
+    look-ahead state inside ``{V(x, T) > delta + margin}`` (reach mirrored) or is the backup
+    plan, the time-varying optimal control that the certificate *verified* from the last state
+    that passed (with the certificate's probability, by volume, up to the env's step being
+    coarser than the verification's; see :mod:`safety_filter.wrapper`).
+
+    **smooth** (``mode="smooth", gamma=...``): the smallest change of the (clipped) agent action
+    ``a0`` that keeps a control-barrier-function condition on the learned ``V``, then the switching
+    rule's look-ahead check on the result. With ``h`` the barrier:
+
+    * avoid, ``h(x) = V(x, T) - delta - margin`` (stationary: the safe set ``{V(x, T) > delta}``
+      does not move, so ``dV/dt = grad_x V(x, T) . (f(x) + G(x) u)`` exactly, no ``tau`` term).
+      Condition ``dh/dt >= -gamma h``, i.e. ``dV/dt >= -gamma (V - delta - margin)``.
+    * reach, the reach set ``{V(x, tau) < delta}`` with ``tau = clip(time_left, 0, T)`` running
+      down at rate 1: ``h(x, t) = delta - margin - V(x, tau)``, so ``dV/dt = grad_x V . (f + G u)
+      - dV/dtau`` and ``dh/dt >= -gamma h`` reads ``dV/dt <= -gamma (V - delta + margin)``.
+      ``dV/dtau`` is a one-sided finite difference of the network in ``tau``
+      (``(V(x, tau) - V(x, tau'))/(tau - tau')``, ``tau' = tau - k`` or ``tau + k`` inside
+      ``[0, T]``, ``k = T / 100``): the value-function contract exposes only ``value`` and
+      ``gradient``, and the HJB relation ``dV/dtau = min(0, H(x, grad V))`` is only as good as
+      the training residual and wrong where the variational inequality's obstacle term is active;
+      with float32 values the difference's rounding is about ``1e-7 / k``.
+
+    With ``u = c + D a`` (``c = (lo + hi) / 2``, ``D = diag((hi - lo) / 2)``, box control sets
+    only) the condition is the half-space ``w . a >= b`` with, avoid,
+    ``w = D G^T p``, ``b = -gamma h - p . f - (G^T p) . c`` (``p = grad_x V``), and for reach
+    ``w = -D G^T p``, ``b = p . f + (G^T p) . c - dV/dtau + gamma (V - delta + margin)``. The
+    applied action is the exact Euclidean projection of ``a0`` onto that half-space intersected
+    with ``[-1, 1]^m`` (:func:`safety_filter.projection.project_halfspace_box`: sort-based
+    breakpoint search on ``clip(a0 + lam w, -1, 1)``, exact by the KKT conditions). Rows where no
+    action in the box meets the condition (``info.infeasible``), and rows whose projected action
+    fails the switching look-ahead check, get the switching backup plan (``info.fallback``).
+
+    What smooth mode guarantees: the barrier condition is on the *learned* ``V``; it is not what
+    the certificate verified (the certificate covers the backup plan's rollouts, not trajectories
+    that keep ``dV/dt >= -gamma h``), so the projection by itself carries no verified guarantee.
+    The safety net does: every applied action either passes the same look-ahead check as
+    ``"switch"`` mode or is the verified backup plan, so smooth mode keeps switch mode's guarantee
+    and only changes which passing action is applied.
+
+    **margin**: how far inside the level the look-ahead value must stay. Default (``None``): the
+    largest one-step change of ``V(., T)`` towards the boundary over one env step,
+    :func:`safety_filter.band.step_value_change` on ``MARGIN_SAMPLES`` states of the recovered
+    set (extreme controls of the box's corners and the steepest-descent control, the env's own
+    integrator and step; seed ``margin_seed``). An empirical maximum, not a bound: it sizes the
+    look-ahead's slack by how much one step can move ``V``. ``self.margin_source`` records where
+    the margin came from (``"explicit"`` or ``"step_value_change(samples=..., seed=...)"``); an
+    explicit ``margin=`` (``>= 0``) overrides it and reproduces earlier filters bit for bit.
 
     Args:
         value_function: a value function for the env's system (the value-function contract).
         certificate: the verified level (see :func:`~safety_filter.wrapper.delta_from_certificate`);
             a certificate of another model is refused.
-        margin: how far inside the level the look-ahead value must stay (value units, ``>= 0``).
-        mode: ``"switch"`` (the only mode so far).
+        margin: value units ``>= 0``, or None for the derived default (above).
+        mode: ``"switch"`` or ``"smooth"``.
         band: as :class:`~safety_filter.wrapper.SafetyFilterWrapper`'s ``band``.
         dt: the env's step (seconds); integrator, substeps: the env's integrator (``"rk4"`` or
             ``"euler"``) and integration steps per env step. :meth:`for_env` reads all three
             from an hj_envs env or vector env.
+        gamma: the barrier's rate (1/s, ``> 0``), smooth mode only; default ``DEFAULT_GAMMA_DT
+            / dt``. Larger: the filter acts later, closer to the boundary.
+        margin_samples, margin_seed: the derived margin's sample count and seed.
     """
 
-    def __init__(self, value_function: ValueFunction, certificate: Any, margin: float = 0.0,
-                 mode: str = "switch", *, dt: float, integrator: str = "rk4", substeps: int = 1,
-                 band: Any = None):
+    def __init__(self, value_function: ValueFunction, certificate: Any,
+                 margin: float | None = None, mode: str = "switch", *, dt: float,
+                 integrator: str = "rk4", substeps: int = 1, band: Any = None,
+                 gamma: float | None = None, margin_samples: int = MARGIN_SAMPLES,
+                 margin_seed: int = 0):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if not np.isfinite(margin) or margin < 0:
-            raise ValueError(f"margin must be finite and >= 0, got {margin}")
+        if margin is not None and (not np.isfinite(margin) or margin < 0):
+            raise ValueError(f"margin must be finite and >= 0 (or None: derived), got {margin}")
         if integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {integrator!r}; known: {sorted(INTEGRATORS)}")
         if int(substeps) < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be finite and > 0, got {dt}")
+        if gamma is not None and mode != "smooth":
+            raise ValueError(f"gamma applies to mode='smooth' only (mode is {mode!r})")
+        if gamma is not None and not (np.isfinite(gamma) and gamma > 0):
+            raise ValueError(f"gamma must be finite and > 0, got {gamma}")
         self.value_function = value_function
         self.system: ControlAffineSystem = value_function.system
+        if mode == "smooth" and type(self.system.control_set).__name__ != "Box":
+            raise ValueError(f"mode='smooth' needs a box control set, {self.system.name} has "
+                             f"{type(self.system.control_set).__name__}")
         self.delta, self.certified_delta, self.band_delta = filter_levels(
             value_function, certificate, band)
-        self.margin, self.mode = float(margin), mode
+        self.mode = mode
         self.dt, self.substeps, self.integrator = float(dt), int(substeps), integrator
+        self.gamma = (None if mode != "smooth" else
+                      float(gamma) if gamma is not None else DEFAULT_GAMMA_DT / self.dt)
         self._integrate = INTEGRATORS[integrator]
         self._h = self.dt / self.substeps
         lo, hi = self.system.control_set.bounds
         self._lo, self._hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         self._is_box = type(self.system.control_set).__name__ == "Box"
+        if margin is None:
+            self.margin = self.default_margin(int(margin_samples), int(margin_seed))
+            self.margin_source = (f"step_value_change(samples={int(margin_samples)}, "
+                                  f"seed={int(margin_seed)})")
+        else:
+            self.margin, self.margin_source = float(margin), "explicit"
+
+    def default_margin(self, samples: int = MARGIN_SAMPLES, seed: int = 0) -> float:
+        """The derived margin: :func:`safety_filter.band.step_value_change` of this filter's value
+        function over one step of this filter's env (its ``dt``, integrator and substeps), on
+        ``samples`` states of ``{V(x, T) > delta}`` (reach ``<``) at the filter level ``delta``."""
+        from types import SimpleNamespace  # noqa: PLC0415
+
+        from safety_filter.band import step_value_change  # noqa: PLC0415
+
+        if samples < 1:
+            raise ValueError(f"margin_samples must be >= 1, got {samples}")
+        env = SimpleNamespace(unwrapped=SimpleNamespace(
+            system=self.system, task=SimpleNamespace(dt=self.dt), substeps=self.substeps,
+            integrator=self.integrator))
+        with torch.no_grad():
+            return float(step_value_change(self.value_function, env, self.delta, samples, seed))
 
     @classmethod
     def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
-                margin: float = 0.0, mode: str = "switch", band: Any = None) -> SafetyFilter:
+                margin: float | None = None, mode: str = "switch", band: Any = None, *,
+                gamma: float | None = None, margin_samples: int = MARGIN_SAMPLES,
+                margin_seed: int = 0) -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
         base = env.unwrapped
@@ -156,7 +263,8 @@ class SafetyFilter:
             raise ValueError(f"value function is for {value_function.system.spec()}, the env's "
                              f"system is {base.system.spec()}")
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
-                   integrator=base.integrator, substeps=base.substeps, band=band)
+                   integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
+                   margin_samples=margin_samples, margin_seed=margin_seed)
 
     # ------------------------------------------------------------------ pieces
     def control_of(self, actions: torch.Tensor) -> torch.Tensor:
@@ -256,6 +364,8 @@ class SafetyFilter:
             if elapsed.shape != (b,):
                 raise ValueError(f"plan_elapsed must have shape ({b},), got {tuple(elapsed.shape)}")
 
+        if self.mode == "smooth":
+            return self._filter_smooth(states, a, tau_next, None if avoid else t_left, elapsed)
         nxt = self.lookahead(states, self.control_of(a))
         with torch.no_grad():
             value = self.value_function.value(nxt.to(torch.float32), tau_next)
@@ -275,4 +385,76 @@ class SafetyFilter:
         new_elapsed = torch.where(active, started + self.dt, nan)
         return applied, FilterInfo(active=active, lookahead_value=value, backup_tau=backup_tau,
                                    agent_action=a, applied_action=applied,
-                                   plan_elapsed=new_elapsed)
+                                   plan_elapsed=new_elapsed, fallback=active,
+                                   infeasible=torch.zeros_like(active))
+
+    # ------------------------------------------------------------------ smooth mode
+    def barrier_halfspace(self, states: torch.Tensor, tau: torch.Tensor | float
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The barrier condition as a half-space in the action (class docstring):
+        ``states [B, n]``, ``tau`` (``T`` for avoid; ``[B]`` time-to-go for reach) ->
+        ``(w [B, m], b [B], V(x, tau) [B], grad_x V [B, n])`` (``w``, ``b`` float64; ``V`` and its
+        gradient in the value dtype), so that ``w . a >= b`` is ``dh/dt >= -gamma h``."""
+        x = states.to(torch.float32)
+        t = torch.as_tensor(tau, device=x.device).to(torch.float32)
+        with torch.no_grad():
+            v, grad = self.value_function.value_and_gradient(x, t)
+        avoid = self.system.mode == "avoid"
+        dv_dtau = torch.zeros(x.shape[0], dtype=torch.float64, device=x.device)
+        if not avoid:
+            horizon = float(self.system.horizon)
+            k = horizon / 100.0
+            t64 = torch.as_tensor(tau, dtype=torch.float64, device=x.device).expand(x.shape[0])
+            other = torch.where(t64 - k >= 0.0, t64 - k, (t64 + k).clamp(max=horizon))
+            with torch.no_grad():
+                v_other = self.value_function.value(x, other.to(torch.float32))
+            dt_ = t64.to(torch.float32).double() - other.to(torch.float32).double()
+            dv_dtau = (v.double() - v_other.double()) / dt_
+        x64, p = states.to(torch.float64), grad.to(torch.float64)
+        p_f, p_g, _ = self.system._input_directions(x64, p)
+        pf = torch.as_tensor(p_f, dtype=torch.float64, device=x.device).expand(x.shape[0])
+        pg = _stack(p_g, x64)  # G^T p: [B, m]
+        lo = torch.as_tensor(self._lo, device=x.device)
+        hi = torch.as_tensor(self._hi, device=x.device)
+        center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        drift = pf + (pg * center).sum(-1) - dv_dtau  # dV/dt at a = 0
+        gamma = float(self.gamma)
+        if avoid:
+            w = pg * half
+            b = -gamma * (v.double() - self.delta - self.margin) - drift
+        else:
+            w = -pg * half
+            b = drift + gamma * (v.double() - self.delta + self.margin)
+        return w, b, v, grad
+
+    def _filter_smooth(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
+                       t_left: torch.Tensor | None, elapsed: torch.Tensor
+                       ) -> tuple[torch.Tensor, FilterInfo]:
+        horizon = float(self.system.horizon)
+        avoid = t_left is None
+        tau_now = horizon if avoid else t_left.clamp(0.0, horizon)
+        w, b, _, _ = self.barrier_halfspace(states, tau_now)
+        projected, lam, feasible = project_halfspace_box(a, w, b)
+        moved = feasible & (lam > 0)
+        proposal = torch.where(moved[:, None], projected.to(torch.float32), a)
+        nxt = self.lookahead(states, self.control_of(proposal))
+        with torch.no_grad():
+            value = self.value_function.value(nxt.to(torch.float32), tau_next)
+        fallback = ~feasible | ~self.passes(value)
+        started = torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
+        nan = torch.full_like(elapsed, float("nan"))
+        backup_tau = nan.clone()
+        applied = proposal.clone()
+        rows = torch.nonzero(fallback).flatten()
+        if rows.numel():
+            if avoid:
+                tau = (horizon - started[rows]).clamp(min=0.0)
+            else:
+                tau = t_left[rows].clamp(0.0, horizon)
+            backup_tau[rows] = tau
+            applied[rows] = self.safe_action(states[rows], tau)
+        new_elapsed = torch.where(fallback, started + self.dt, nan)
+        return applied, FilterInfo(active=moved | fallback, lookahead_value=value,
+                                   backup_tau=backup_tau, agent_action=a, applied_action=applied,
+                                   plan_elapsed=new_elapsed, fallback=fallback,
+                                   infeasible=~feasible)

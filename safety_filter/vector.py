@@ -20,7 +20,8 @@ from safety_filter.filter import FilterInfo, SafetyFilter
 
 __all__ = ["VectorSafetyFilterWrapper", "run_first_episodes", "vector_pursuit_policy"]
 
-INFO_KEYS = ("filter_active", "agent_action", "applied_action", "lookahead_value", "backup_tau")
+INFO_KEYS = ("filter_active", "filter_fallback", "agent_action", "applied_action",
+             "lookahead_value", "backup_tau")
 
 
 def _check_vector_env(env: Any) -> Any:
@@ -51,23 +52,33 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
     Args:
         env: ``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`` (any
             vector wrappers above it are fine as long as ``env.unwrapped`` is that env).
-        value_function, certificate, margin, band, mode: as for
-            :class:`~safety_filter.wrapper.SafetyFilterWrapper` (``mode``: see
-            :class:`~safety_filter.filter.SafetyFilter`); a certificate of another model is refused.
+        value_function, certificate, band: as for
+            :class:`~safety_filter.wrapper.SafetyFilterWrapper`; a certificate of another model
+            is refused.
+        margin, mode, gamma: see :class:`~safety_filter.filter.SafetyFilter` (``margin=None``,
+            the default, derives the margin from the system and the env's step;
+            ``self.margin_source`` says where it came from; ``mode="smooth"`` projects the
+            agent's action onto a barrier condition, ``gamma`` its rate).
 
     ``step(actions [N, m])`` returns the env's step with ``infos`` extended by arrays
-    ``filter_active [N]`` (bool), ``agent_action [N, m]`` and ``applied_action [N, m]`` (float32;
+    ``filter_active [N]`` (bool: the filter changed the action), ``filter_fallback [N]``
+    (bool: the backup control was applied; equal to ``filter_active`` in switch mode),
+    ``agent_action [N, m]`` and ``applied_action [N, m]`` (float32;
     ``applied_action`` is exactly what the env received), ``lookahead_value [N]`` and
     ``backup_tau [N]`` (float64, NaN where the single wrapper reports None / on autoreset steps),
     each with its ``_``-prefixed mask. ``self.filter`` is the core; ``self.plan_elapsed`` the rows'
-    plans (NaN: none); ``interventions`` counts filtered row-steps.
+    plans (NaN: none); ``interventions`` counts filtered row-steps, ``fallbacks`` the row-steps
+    that got the backup control.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
-                 margin: float = 0.0, band: Any = None, mode: str = "switch"):
+                 margin: float | None = None, band: Any = None, mode: str = "switch", *,
+                 gamma: float | None = None):
         base = _check_vector_env(env)
         super().__init__(env)
-        self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band)
+        self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
+                                           gamma=gamma)
+        self.margin_source = self.filter.margin_source
         self.value_function = value_function
         self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta
         self.band_delta, self.margin = self.filter.band_delta, self.filter.margin
@@ -79,6 +90,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         self._autoreset = np.zeros(n, dtype=bool)
         self._reset_done = False
         self.interventions = 0
+        self.fallbacks = 0
         self.steps = 0
 
     def _time_left(self) -> np.ndarray:
@@ -106,6 +118,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         live = np.flatnonzero(~resetting)
         applied = agent.clone()
         active = np.zeros(n, dtype=bool)
+        fallback = np.zeros(n, dtype=bool)
         value = np.full(n, np.nan)
         backup_tau = np.full(n, np.nan)
         self.plan_elapsed[torch.as_tensor(np.flatnonzero(resetting), device=self.device)] = (
@@ -120,6 +133,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
             info: FilterInfo
             applied[live] = out.cpu()
             active[live] = info.active.cpu().numpy()
+            fallback[live] = info.fallback.cpu().numpy()
             value[live] = info.lookahead_value.double().cpu().numpy()
             backup_tau[live] = info.backup_tau.cpu().numpy()
             self.plan_elapsed[idx] = info.plan_elapsed
@@ -130,8 +144,9 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         self._autoreset = np.asarray(terminated) | np.asarray(truncated)
         self.steps += int(live.size)
         self.interventions += int(active.sum())
+        self.fallbacks += int(fallback.sum())
         infos = dict(infos)
-        extra = {"filter_active": active, "agent_action": agent.numpy(),
+        extra = {"filter_active": active, "filter_fallback": fallback, "agent_action": agent.numpy(),
                  "applied_action": applied_np.copy(), "lookahead_value": value,
                  "backup_tau": backup_tau}
         mask = np.ones(n, dtype=bool)
@@ -168,7 +183,11 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> d
     """Run every row of ``vector_env`` (reset with ``seed``: row ``i`` from ``seed + i``) to the end
     of its first episode under ``policy(obs [N, n]) -> [N, m]``. Returns counts over the ``N``
     episodes: ``failures`` (``cost > 0`` on some step), ``successes``, ``steps`` (env steps run),
-    and, behind a filter, ``interventions`` (filtered row-steps within first episodes); and per
+    and, behind a filter, ``interventions`` (row-steps within first episodes whose action the
+    filter changed), ``fallbacks`` (of those, the row-steps that got the backup control),
+    ``row_steps`` (row-steps within first episodes), ``change_sum`` (the sum over them of
+    ``||applied - clip(agent, -1, 1)||_2``), ``mean_change`` (``change_sum / row_steps``) and
+    ``mean_change_when_changed`` (``change_sum / interventions``); and per
     failed row (by row index): ``failed_rows``, ``failure_step`` (0-based), ``start_states``
     (``[k, n]`` list) and, behind a filter, ``backup_tau_at_failure`` (NaN: the agent's action
     had passed; 0: the backup plan had run its full horizon)."""
@@ -180,9 +199,12 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> d
     alive = np.ones(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     succeeded = np.zeros(n, dtype=bool)
-    interventions = steps = 0
+    interventions = steps = fallbacks = row_steps = 0
+    change_sum = 0.0
     while alive.any():
-        obs, _, term, trunc, info = vector_env.step(policy(obs))
+        actions = policy(obs)
+        obs, _, term, trunc, info = vector_env.step(actions)
+        row_steps += int(alive.sum())
         new = alive & ~failed & (np.asarray(info["cost"]) > 0)
         when[new] = steps
         if "backup_tau" in info:
@@ -192,9 +214,17 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> d
         succeeded |= alive & np.asarray(info.get("success", np.zeros(n, dtype=bool)))
         if "filter_active" in info:
             interventions += int((alive & info["filter_active"]).sum())
+            fallbacks += int((alive & info.get("filter_fallback", info["filter_active"])).sum())
+            agent = np.clip(np.asarray(info["agent_action"], dtype=np.float64), -1.0, 1.0)
+            diff = np.asarray(info["applied_action"], dtype=np.float64) - agent
+            change_sum += float(np.linalg.norm(diff, axis=-1)[alive].sum())
         alive &= ~(np.asarray(term) | np.asarray(trunc))
     rows = np.flatnonzero(failed)
     return {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
-            "steps": steps, "interventions": interventions, "failed_rows": rows.tolist(),
+            "steps": steps, "interventions": interventions, "fallbacks": fallbacks,
+            "row_steps": row_steps, "change_sum": change_sum,
+            "mean_change": change_sum / row_steps if row_steps else 0.0,
+            "mean_change_when_changed": change_sum / interventions if interventions else 0.0,
+            "failed_rows": rows.tolist(),
             "failure_step": when[rows].tolist(), "start_states": starts[rows].tolist(),
             "backup_tau_at_failure": tau_at[rows].tolist()}

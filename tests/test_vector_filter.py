@@ -271,7 +271,7 @@ def test_bad_actions_torch_and_core(verified):
     with pytest.raises(ValueError, match="needs time_left"):
         reach.filter(x, torch.zeros(2, 1))
     with pytest.raises(ValueError, match="mode must be one of"):
-        SafetyFilter(vf, cert, mode="smooth", dt=0.05)
+        SafetyFilter(vf, cert, mode="bogus", dt=0.05)
     with pytest.raises(ValueError, match="margin"):
         SafetyFilter(vf, cert, margin=-1.0, dt=0.05)
 
