@@ -73,6 +73,8 @@ class SafeRLReport:
     episodes: list[dict] = field(default_factory=list)
     model: Any = field(default=None, repr=False)
     interrupted: bool = False
+    n_envs: int = 1
+    safety: dict = field(default_factory=dict)
 
     def write_episodes_csv(self, path: str | os.PathLike) -> Path:
         """One row per training episode (:data:`EPISODE_FIELDS`)."""
@@ -97,43 +99,120 @@ class SafeRLReport:
             "intervention_rate": (sum(e["interventions"] for e in eps)
                                   / max(sum(e["length"] for e in eps), 1)),
             "wall_s": self.wall_s,
+            "n_envs": self.n_envs,
+            **{f"logged_{k}": v for k, v in self.safety.items()},
         }
+
+
+class _OverridePenalty(gym.Wrapper):
+    """The learner's reward minus ``penalty * info["filter_active"]`` (single-env path)."""
+
+    def __init__(self, env: gym.Env, penalty: float):
+        super().__init__(env)
+        self.penalty = float(penalty)
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return obs, r - self.penalty * float(info.get("filter_active", False)), term, trunc, info
+
+
+REPLAY_ACTIONS = ("agent", "applied")
 
 
 def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: int = 0,
                 value_function=None, certificate=None, margin: float = 0.02,
                 device: str = "cpu", tensorboard_log: str | None = None,
-                progress_bar: bool | None = None) -> SafeRLReport:
-    """Train an SB3 agent on ``env_id``; with ``value_function`` and ``certificate`` the env is
-    wrapped in :class:`~safety_filter.wrapper.SafetyFilterWrapper`. Returns the trained model and
-    every episode's return, cost and interventions during training. ``tensorboard_log``: SB3's
-    TensorBoard directory (needs ``tensorboard``). A ``KeyboardInterrupt`` (SIGINT, or SIGTERM
-    where the caller maps it so) raises :class:`AgentInterrupted` carrying the partial report."""
+                progress_bar: bool | None = None, n_envs: int = 1, replay_action: str = "agent",
+                override_penalty: float = 0.0, **filter_kwargs: Any) -> SafeRLReport:
+    """Train an SB3 agent on ``env_id``; with ``value_function`` and ``certificate`` behind the
+    safety filter. Returns the trained model and every episode's return, cost and interventions
+    during training.
+
+    ``n_envs == 1``: one Gymnasium env, wrapped in
+    :class:`~safety_filter.wrapper.SafetyFilterWrapper` when filtered. ``n_envs > 1``: the native
+    batched env as an SB3 VecEnv (:class:`~safety_filter.sb3.NativeVecEnv`, rows seeded
+    ``seed + i``) with the batched filter core; PPO then collects ``max(2048 // n_envs, 8)``
+    steps per row and update (SB3's 2048 steps per update, as on one env). ``filter_kwargs``
+    (``band``, ``mode``, and the core's further options) go to the filter unchanged. Every run logs
+    :class:`~safety_filter.sb3.SafetyStatsCallback`'s figures to SB3's logger (its final figures
+    are ``report.safety``). ``replay_action``: what an off-policy learner (SAC) stores, the agent's
+    proposal (``"agent"``, SB3's default) or the action the env executed (``"applied"``,
+    :class:`~safety_filter.sb3.AppliedActionReplayBuffer`). ``override_penalty >= 0``: the learner's
+    reward loses ``override_penalty`` on each filtered step (episode returns stay the env's).
+    ``tensorboard_log``: SB3's TensorBoard directory (needs ``tensorboard``). A
+    ``KeyboardInterrupt`` (SIGINT, or SIGTERM where the caller maps it so) raises
+    :class:`AgentInterrupted` carrying the partial report."""
     try:
         import stable_baselines3 as sb3
     except ImportError as e:
         raise ImportError("hjr rl needs stable-baselines3: pip install 'hj-envs[rl]'") from e
+    from safety_filter.sb3 import (  # noqa: PLC0415
+        AppliedActionReplayBuffer,
+        NativeVecEnv,
+        SafetyStatsCallback,
+        filtered_vec_env,
+    )
+
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; known: {ALGOS}")
-    env: gym.Env = gym.make(env_id)
+    if int(n_envs) < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    if replay_action not in REPLAY_ACTIONS:
+        raise ValueError(f"replay_action must be one of {REPLAY_ACTIONS}, got {replay_action!r}")
+    if not (np.isfinite(override_penalty) and override_penalty >= 0):
+        raise ValueError(f"override_penalty must be finite and >= 0, got {override_penalty}")
     filtered = value_function is not None
-    if filtered:
-        from safety_filter.wrapper import SafetyFilterWrapper
+    if replay_action == "applied" and not filtered:
+        raise ValueError("replay_action='applied' needs the filter (value_function, certificate)")
+    n_envs = int(n_envs)
+    kwargs: dict[str, Any] = {}
+    if n_envs == 1:
+        env: Any = gym.make(env_id)
+        if filtered:
+            from safety_filter.wrapper import SafetyFilterWrapper
 
-        env = SafetyFilterWrapper(env, value_function, certificate, margin=margin)
-    recorder = EpisodeCostRecorder(env)
-    model = getattr(sb3, algo)("MlpPolicy", recorder, seed=seed, device=device, verbose=0,
-                               tensorboard_log=tensorboard_log)
+            env = SafetyFilterWrapper(env, value_function, certificate, margin=margin,
+                                      **filter_kwargs)
+        recorder = EpisodeCostRecorder(env)
+        env = _OverridePenalty(recorder, override_penalty) if override_penalty else recorder
+
+        def episodes() -> list[dict]:
+            return recorder.episodes
+    else:
+        if filtered:
+            env = filtered_vec_env(env_id, n_envs, value_function, certificate, margin, seed=seed,
+                                   override_penalty=override_penalty, **filter_kwargs)
+        else:
+            env = NativeVecEnv(env_id, n_envs, seed=seed, override_penalty=override_penalty)
+
+        def episodes() -> list[dict]:
+            return env.episodes
+    if replay_action == "applied":
+        if algo == "PPO":
+            raise ValueError("replay_action='applied' is for off-policy algorithms (SAC); PPO "
+                             "keeps no replay buffer")
+        kwargs.update(replay_buffer_class=AppliedActionReplayBuffer)
+    if algo == "PPO" and n_envs > 1:  # SB3's rollout of 2048 steps, spread over the rows
+        kwargs.update(n_steps=max(2048 // n_envs, 8))
+    model = getattr(sb3, algo)("MlpPolicy", env, seed=seed, device=device, verbose=0,
+                               tensorboard_log=tensorboard_log, **kwargs)
+    stats = SafetyStatsCallback()
     t0 = time.perf_counter()
     bar = _has_rich() if progress_bar is None else progress_bar
+
+    def report(interrupted: bool) -> SafeRLReport:
+        safety = {"intervention_rate": stats.interventions / max(stats.steps, 1),
+                  "cost_rate": stats.cost_steps / max(stats.steps, 1),
+                  "episode_failures": stats.failures}
+        return SafeRLReport(env_id, algo, int(timesteps), filtered, seed,
+                            time.perf_counter() - t0, list(episodes()), model,
+                            interrupted=interrupted, n_envs=n_envs, safety=safety)
+
     try:
-        model.learn(total_timesteps=int(timesteps), progress_bar=bar)
+        model.learn(total_timesteps=int(timesteps), progress_bar=bar, callback=stats)
     except KeyboardInterrupt:
-        raise AgentInterrupted(SafeRLReport(
-            env_id, algo, int(timesteps), filtered, seed, time.perf_counter() - t0,
-            recorder.episodes, model, interrupted=True)) from None
-    return SafeRLReport(env_id, algo, int(timesteps), filtered, seed, time.perf_counter() - t0,
-                        recorder.episodes, model)
+        raise AgentInterrupted(report(True)) from None
+    return report(False)
 
 
 def _has_rich() -> bool:

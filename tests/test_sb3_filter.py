@@ -293,3 +293,36 @@ def test_single_and_vector_wrappers_share_the_filter_keys(avoid_model):
     vec.reset(seed=0)
     info_v = vec.step(np.zeros((2, 1), np.float32))[-1]
     assert FILTER_KEYS <= set(info_s) and FILTER_KEYS <= set(info_v)
+
+
+def test_hjr_rl_n_envs_trains_on_the_batched_path(tmp_path, capsys):
+    import json
+
+    from hjr.main import main
+
+    out = tmp_path / "rl"
+    rc = main(["rl", "dubins3d-avoid", "--n-envs", "16", "--compare", "--timesteps", "256",
+               "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    rows = json.loads((out / "summary.json").read_text())
+    assert [r["filtered"] for r in rows] == [False, True]
+    for r in rows:
+        assert r["n_envs"] == 16 and r["episodes"] >= 1
+        assert (out / r["label"] / "model.zip").is_file()
+        lines = (out / r["label"] / "episodes.csv").read_text().strip().splitlines()
+        assert len(lines) - 1 == r["episodes"]
+    assert rows[0]["logged_intervention_rate"] == 0.0 < rows[1]["logged_intervention_rate"]
+    assert rows[1]["intervention_rate"] > 0
+
+
+def test_hjr_rl_sac_applied_action_and_bad_flags(tmp_path, capsys):
+    from hjr.main import main
+
+    rc = main(["rl", "dubins3d-avoid", "--algo", "SAC", "--n-envs", "4", "--replay-action",
+               "applied", "--override-penalty", "0.1", "--timesteps", "120", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    for argv, msg in [(["--n-envs", "0"], "--n-envs"),
+                      (["--replay-action", "applied"], "for SAC"),
+                      (["--override-penalty", "-1"], "--override-penalty")]:
+        assert main(["rl", "dubins3d-avoid", *argv]) != 0
+        assert msg in capsys.readouterr().err

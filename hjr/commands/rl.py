@@ -2,6 +2,12 @@
 
     hjr rl dubins3d-avoid --compare --timesteps 20000 --out runs/rl-d3a
     hjr rl hj_envs/MultiVehicleCollision-v0 --algo SAC --timesteps 5000
+    hjr rl dubins3d-avoid --n-envs 16 --compare --timesteps 200000 --out runs/rl-d3a-16
+
+``--n-envs K`` (K > 1) trains on the native batched env (one torch step for all K rows, the
+batched filter core; :class:`safety_filter.sb3.NativeVecEnv`); ``--n-envs 1`` on one Gymnasium env
+behind ``SafetyFilterWrapper``. Either way SB3's logger gets the filter's intervention rate, the
+cost rate and the failed episodes (``safety/...``; TensorBoard under ``--out`` when installed).
 
 The filter uses the shipped verified model of the env's system (``--model`` to name another
 shipped model, a run directory or a model file, with ``--certificate``). Under ``--out`` each run
@@ -70,6 +76,15 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CLIError(f"--timesteps must be >= 1, got {args.timesteps}")
     if args.margin < 0:
         raise CLIError(f"--margin must be >= 0, got {args.margin:g}")
+    if args.n_envs < 1:
+        raise CLIError(f"--n-envs must be >= 1, got {args.n_envs}")
+    if not args.override_penalty >= 0:
+        raise CLIError(f"--override-penalty must be >= 0, got {args.override_penalty:g}")
+    if args.replay_action == "applied" and args.algo != "SAC":
+        raise CLIError("--replay-action applied is for SAC (an off-policy learner); PPO keeps no "
+                       "replay buffer")
+    if args.replay_action == "applied" and args.no_filter:
+        raise CLIError("--replay-action applied needs the filter; drop --no-filter")
     if args.compare and args.no_filter:
         raise CLIError("--compare already runs without the filter; drop --no-filter")
 
@@ -102,14 +117,18 @@ def _cmd_rl(args: argparse.Namespace) -> int:
     tb = None
     if out is not None and importlib.util.find_spec("tensorboard") is not None:
         tb = str(out / "tensorboard")
-    print(f"{env_id}: {args.algo}, {args.timesteps} steps, seed {args.seed}")
+    print(f"{env_id}: {args.algo}, {args.timesteps} steps, seed {args.seed}, "
+          f"{args.n_envs} env{'s' if args.n_envs > 1 else ''}")
     rows = []
     for with_filter in runs:
         label = "filtered" if with_filter else "unfiltered"
         try:
             rep = train_agent(env_id, args.algo, args.timesteps, args.seed,
                               vf if with_filter else None, cert, args.margin,
-                              tensorboard_log=tb, progress_bar=False if args.quiet else None)
+                              tensorboard_log=tb, progress_bar=False if args.quiet else None,
+                              n_envs=args.n_envs,
+                              replay_action=args.replay_action if with_filter else "agent",
+                              override_penalty=args.override_penalty if with_filter else 0.0)
         except AgentInterrupted as e:
             rows.append(_save(e.report, out, label))
             where = f"; model and episodes so far saved under {out}" if out else ""
@@ -145,6 +164,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="certificate of --model when it is not a shipped model")
     p.add_argument("--margin", type=float, default=0.02,
                    help="filter margin in value units (default 0.02)")
+    p.add_argument("--n-envs", type=int, default=1,
+                   help="parallel envs; > 1 trains on the native batched env with the batched "
+                        "filter (default 1: one Gymnasium env)")
+    p.add_argument("--replay-action", default="agent", choices=("agent", "applied"),
+                   help="what SAC's replay buffer stores for a filtered step: the agent's "
+                        "proposal (default, SB3's behaviour) or the action the env executed")
+    p.add_argument("--override-penalty", type=float, default=0.0,
+                   help="subtract this from the learner's reward on every filtered step "
+                        "(default 0: off; episode returns stay the env's)")
     p.add_argument("--compare", action="store_true", help="run without and with the filter")
     p.add_argument("--no-filter", action="store_true", help="train without the filter only")
     p.add_argument("--out", default=None,
