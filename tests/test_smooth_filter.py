@@ -1,0 +1,214 @@
+"""Issue 9 (RL scale): the core's smooth mode, the exact half-space-and-box projection, the derived
+default margin and the safe-RL step adapters."""
+
+from __future__ import annotations
+
+import itertools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hj_envs  # noqa: F401  (registers the env ids)
+from safety_filter import SafetyFilterWrapper
+from safety_filter.band import step_value_change
+from safety_filter.filter import SafetyFilter
+from safety_filter.pretrained import load_verified
+from safety_filter.projection import project_halfspace_box
+from safety_filter.safe_rl import CostEnv, CostInfoEnv, VectorCostEnv, VectorCostInfoEnv
+from safety_filter.vector import (
+    VectorSafetyFilterWrapper,
+    run_first_episodes,
+    vector_pursuit_policy,
+)
+
+torch.set_num_threads(1)
+AVOID = "hj_envs/Dubins3DAvoid-v0"
+
+
+@pytest.fixture(scope="module")
+def avoid_model():
+    return load_verified("dubins3d-avoid")
+
+
+def _venv(n, env_id=AVOID):
+    return gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+
+
+# ---------------------------------------------------------------------- projection
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_projection_is_the_nearest_feasible_point(m):
+    """Against brute force on a fine grid of the box (m <= 3): the projection is feasible, no grid
+    point of the half-space is nearer than it (up to the grid's resolution), and its KKT form
+    holds: ``a* = clip(a0 + lam w)`` with ``lam >= 0``, the constraint active where ``lam > 0``."""
+    rng = np.random.default_rng(m)
+    b_rows = 200
+    a0 = torch.tensor(rng.uniform(-1.4, 1.4, (b_rows, m)))
+    w = torch.tensor(rng.normal(size=(b_rows, m)))
+    w[torch.tensor(rng.random((b_rows, m)) < 0.15)] = 0.0
+    b = torch.tensor(rng.normal(size=b_rows))
+    a, lam, feasible = project_halfspace_box(a0, w, b)
+    axis = np.linspace(-1.0, 1.0, {1: 4001, 2: 401, 3: 61}[m])
+    grid = torch.tensor(np.array(list(itertools.product(axis, repeat=m))))
+    step = axis[1] - axis[0]
+    a0c = a0.clamp(-1, 1)
+    for i in range(b_rows):
+        if not feasible[i]:
+            assert float(w[i].abs().sum()) < float(b[i])  # really no feasible action
+            continue
+        assert float(w[i] @ a[i]) >= float(b[i]) - 1e-9
+        assert torch.equal(a[i], (a0c[i] + lam[i] * w[i]).clamp(-1, 1))
+        if lam[i] > 0:
+            assert abs(float(w[i] @ a[i]) - float(b[i])) < 1e-9
+        ok = grid @ w[i] >= b[i]
+        if ok.any():
+            best = float(((grid[ok] - a0c[i]) ** 2).sum(-1).min().sqrt())
+            mine = float(((a[i] - a0c[i]) ** 2).sum().sqrt())
+            assert mine <= best + 1e-12 + step * np.sqrt(m) * 1.01
+    assert 20 < int(feasible.sum()) < b_rows and int((lam > 0).sum()) > 20
+
+
+def test_projection_bad_input():
+    with pytest.raises(ValueError, match="need a0"):
+        project_halfspace_box(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        project_halfspace_box(torch.zeros(1, 1), torch.tensor([[float("nan")]]), torch.zeros(1))
+
+
+# ---------------------------------------------------------------------- smooth mode
+def test_smooth_mode_on_the_demo_agent(avoid_model):
+    """256 greedy Dubins3D episodes at the derived margin: no collision in either mode; the smooth
+    mode changes actions by less per changed step than switching does."""
+    vf, cert = avoid_model
+    out = {}
+    for mode in ("switch", "smooth"):
+        env = VectorSafetyFilterWrapper(_venv(256), vf, cert, mode=mode)
+        out[mode] = run_first_episodes(env, vector_pursuit_policy(env), seed=0)
+    sw, sm = out["switch"], out["smooth"]
+    assert sw["failures"] == 0 and sm["failures"] == 0, (sw["failures"], sm["failures"])
+    assert sw["fallbacks"] == sw["interventions"] > 0
+    assert 0 < sm["fallbacks"] < sm["interventions"]  # projections as well as fallbacks
+    assert sm["mean_change_when_changed"] < 0.9 * sw["mean_change_when_changed"], (sm, sw)
+
+
+def test_smooth_applied_action_meets_the_barrier(avoid_model):
+    """On states of a band near the boundary: rows that were projected meet ``w . a >= b`` (the
+    barrier condition), unchanged rows keep the agent's exact action, infeasible rows and rows
+    whose projection failed the look-ahead got the switching backup's action."""
+    vf, cert = avoid_model
+    venv = _venv(1)
+    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", gamma=10.0)
+    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
+    rng = np.random.default_rng(0)
+    x = torch.tensor(rng.uniform([-1, -1, -np.pi], [1, 1, np.pi], (4096, 3)))
+    with torch.no_grad():
+        v = vf.value(x.float(), vf.system.horizon)
+    x = x[(v > 0.03) & (v < 0.4)][:512]
+    a = torch.tensor(rng.uniform(-1, 1, (x.shape[0], 1)), dtype=torch.float32)
+    applied, info = smooth.filter(x, a)
+    w, b, _, _ = smooth.barrier_halfspace(x, vf.system.horizon)
+    moved = info.active & ~info.fallback
+    assert int(moved.sum()) > 10 and int(info.infeasible.sum()) > 0
+    assert bool((w[moved] * applied[moved].double()).sum(-1).ge(b[moved] - 1e-5).all())
+    keep = ~info.active
+    assert torch.equal(applied[keep], a[keep])
+    assert bool((~smooth.passes(info.lookahead_value[info.fallback & ~info.infeasible])).all())
+    fb = torch.nonzero(info.fallback).flatten()
+    assert torch.equal(applied[fb], switch.safe_action(x[fb], vf.system.horizon))
+    assert bool(torch.isfinite(info.plan_elapsed[fb]).all())
+    assert bool(torch.isnan(info.plan_elapsed[~info.fallback]).all())
+
+
+def test_smooth_reach_runs_and_keeps_passing_actions():
+    vf, cert = load_verified("dubins3d-reach")
+    env = VectorSafetyFilterWrapper(_venv(64, "hj_envs/Dubins3DReach-v0"), vf, cert, margin=0.0,
+                                    mode="smooth")
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    changed = 0
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (64, 1)).astype(np.float32)
+        _, _, _, _, info = env.step(a)
+        same = ~info["filter_active"]
+        assert np.array_equal(info["applied_action"][same], a[same])
+        assert not (info["filter_fallback"] & ~info["filter_active"]).any()
+        changed += int(info["filter_active"].sum())
+    assert changed > 0
+
+
+def test_smooth_and_gamma_errors(avoid_model):
+    vf, cert = avoid_model
+    with pytest.raises(ValueError, match="gamma applies to mode='smooth' only"):
+        SafetyFilter(vf, cert, 0.0, dt=0.05, gamma=1.0)
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="gamma must be finite and > 0"):
+            SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, gamma=bad)
+    f = SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05)
+    assert f.gamma == pytest.approx(0.25 / 0.05)
+
+
+# ---------------------------------------------------------------------- default margin
+def test_default_margin_is_the_one_step_value_change(avoid_model):
+    vf, cert = avoid_model
+    env = gym.make(AVOID)
+    core = SafetyFilter.for_env(env, vf, cert)
+    want = step_value_change(vf, env, core.delta, 4096, 0)
+    assert core.margin == want > 0.02
+    assert core.margin_source == "step_value_change(samples=4096, seed=0)"
+    explicit = SafetyFilter.for_env(env, vf, cert, margin=0.0)
+    assert explicit.margin == 0.0 and explicit.margin_source == "explicit"
+    venv = VectorSafetyFilterWrapper(_venv(2), vf, cert)
+    assert venv.margin == core.margin and venv.margin_source == core.margin_source
+    other = SafetyFilter.for_env(env, vf, cert, margin_samples=512, margin_seed=3)
+    assert other.margin != core.margin and "samples=512, seed=3" in other.margin_source
+    with pytest.raises(ValueError, match="margin_samples"):
+        SafetyFilter.for_env(env, vf, cert, margin_samples=0)
+
+
+# ---------------------------------------------------------------------- safe-RL adapters
+def test_cost_env_six_tuple_and_back(avoid_model):
+    vf, cert = avoid_model
+    for make in (lambda: gym.make(AVOID),
+                 lambda: SafetyFilterWrapper(gym.make(AVOID), vf, cert, margin=0.02)):
+        plain, six, five = make(), CostEnv(make()), CostInfoEnv(CostEnv(make()))
+        for e in (plain, six, five):
+            e.reset(seed=3)
+        costs = []
+        for _ in range(40):
+            a = np.array([1.0], np.float32)  # circle into the obstacle (unfiltered)
+            o, r, te, tr, info = plain.step(a)
+            o6, r6, c6, te6, tr6, info6 = six.step(a)
+            o5, r5, te5, tr5, info5 = five.step(a)
+            assert isinstance(c6, float) and c6 == info["cost"] == info5["cost"]
+            assert np.array_equal(o, o6) and np.array_equal(o, o5)
+            assert (r, te, tr) == (r6, te6, tr6) == (r5, te5, tr5)
+            costs.append(c6)
+            if te or tr:
+                break
+        assert len(costs) > 1
+    # the unfiltered circling car reaches the obstacle: the adapter reports cost 1 there
+    e = CostEnv(gym.make(AVOID))
+    e.reset(options={"state": np.array([0.0, 0.0, 0.0])})  # inside the obstacle disk
+    assert e.step(np.zeros(1, np.float32))[2] == 1.0
+
+
+def test_vector_cost_env_and_errors(avoid_model):
+    vf, cert = avoid_model
+    six = VectorCostEnv(VectorSafetyFilterWrapper(_venv(8), vf, cert, margin=0.02))
+    five = VectorCostInfoEnv(VectorCostEnv(_venv(8)))
+    six.reset(seed=0)
+    five.reset(seed=0)
+    a = np.zeros((8, 1), np.float32)
+    _, _, cost, _, _, info = six.step(a)
+    assert cost.shape == (8,) and cost.dtype == np.float64 and np.array_equal(cost, info["cost"])
+    _, _, _, _, info5 = five.step(a)
+    assert info5["cost"].shape == (8,) and info5["_cost"].all()
+    with pytest.raises(KeyError, match="no 'risk' entry"):
+        e = CostEnv(gym.make(AVOID), cost_key="risk")
+        e.reset(seed=0)
+        e.step(np.zeros(1, np.float32))
+    with pytest.raises(ValueError, match="got 5 items"):
+        e = CostInfoEnv(gym.make(AVOID))
+        e.reset(seed=0)
+        e.step(np.zeros(1, np.float32))
