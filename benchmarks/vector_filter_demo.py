@@ -7,9 +7,13 @@ For each shipped avoid model (``dubins3d-avoid``, ``multi-vehicle-collision``) i
 native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, row ``i`` reset
 from seed ``seed + i``), runs every row to the end of its first episode under the greedy pursuit
 agent (:func:`safety_filter.vector.vector_pursuit_policy`) bare and behind
-:class:`~safety_filter.VectorSafetyFilterWrapper` at margin 0 and at the demo's margin 0.02, and
-records collisions (episodes with ``cost > 0`` on some step), successes, filtered row-steps and
-wall time. ``collision_upper_95`` / ``collision_upper_1e-6`` are one-sided Clopper-Pearson upper
+:class:`~safety_filter.VectorSafetyFilterWrapper`: switch mode at margin 0, at the demo's margin
+0.02 and at the derived default margin (``margin=None``: the one-step value change,
+:class:`~safety_filter.filter.SafetyFilter`), and smooth mode (default ``gamma``) at margin 0.02
+and at the default margin. It records collisions (episodes with ``cost > 0`` on some step),
+successes, changed row-steps (``interventions``), fallbacks to the backup control, the mean
+change ``||applied - agent||`` per row-step and per changed row-step, and wall time.
+``collision_upper_95`` / ``collision_upper_1e-6`` are one-sided Clopper-Pearson upper
 bounds on the per-episode collision probability of this agent from the task's start
 distribution, at confidence 0.95 and ``1 - 1e-6``. For each collision the row, its step, the
 start's ``V(x0, T)`` (below ``delta``: the start lies outside the recovered safe set) and the backup
@@ -66,6 +70,15 @@ def run(name: str, env_id: str, episodes: int, seed: int) -> dict:
     for margin in MARGINS:
         env = VectorSafetyFilterWrapper(make(), vf, cert, margin=margin)
         rec[f"filtered_margin_{margin:g}"] = measure(env)
+    for mode, margin, key in (("switch", None, "filtered_default_margin"),
+                              ("smooth", 0.02, "smooth_margin_0.02"),
+                              ("smooth", None, "smooth_default_margin")):
+        t0 = time.perf_counter()
+        env = VectorSafetyFilterWrapper(make(), vf, cert, margin=margin, mode=mode)
+        build = time.perf_counter() - t0
+        rec[key] = out = measure(env)
+        out.update(mode=mode, margin=env.margin, margin_source=env.margin_source,
+                   gamma=env.filter.gamma, build_seconds=round(build, 3))
     return rec
 
 
@@ -84,8 +97,10 @@ def main(argv: list[str] | None = None) -> int:
         results["models"][name] = rec = run(name, env_id, args.episodes, args.seed)
         for key, val in rec.items():
             if isinstance(val, dict):
-                print(f"{name:24s} {key:22s} collisions {val['failures']:5d}/{val['episodes']}  "
-                      f"CP95 {val['collision_upper_95']:.2e}  steps {val['steps']:3d}  "
+                print(f"{name:24s} {key:24s} collisions {val['failures']:5d}/{val['episodes']}  "
+                      f"CP95 {val['collision_upper_95']:.2e}  changed {val['interventions']:6d}  "
+                      f"fallback {val['fallbacks']:6d}  mean change {val['mean_change']:.4f} "
+                      f"(per changed {val['mean_change_when_changed']:.3f})  "
                       f"{val['seconds']:.2f} s", flush=True)
     write_json_atomic(args.out, results)
     print(f"wrote {args.out}")
