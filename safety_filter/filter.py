@@ -302,6 +302,10 @@ class SafetyFilter:
         t = torch.as_tensor(tau, device=x.device).to(torch.float32)
         with torch.no_grad():
             _, grad = self.value_function.value_and_gradient(x, t)
+        return self._action_of_gradient(x, grad)
+
+    def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+        """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""
         u = self.system.optimal_control(x, grad).to(torch.float64)
         lo = torch.as_tensor(self._lo, device=u.device)
         hi = torch.as_tensor(self._hi, device=u.device)
@@ -433,7 +437,7 @@ class SafetyFilter:
         horizon = float(self.system.horizon)
         avoid = t_left is None
         tau_now = horizon if avoid else t_left.clamp(0.0, horizon)
-        w, b, _, _ = self.barrier_halfspace(states, tau_now)
+        w, b, _, grad = self.barrier_halfspace(states, tau_now)
         projected, lam, feasible = project_halfspace_box(a, w, b)
         moved = feasible & (lam > 0)
         proposal = torch.where(moved[:, None], projected.to(torch.float32), a)
@@ -452,7 +456,16 @@ class SafetyFilter:
             else:
                 tau = t_left[rows].clamp(0.0, horizon)
             backup_tau[rows] = tau
-            applied[rows] = self.safe_action(states[rows], tau)
+            # the barrier's gradient is the backup's where the backup's tau is the barrier's (a
+            # new avoid plan, tau = T; reach, tau = time left): only running plans need a query
+            fresh = started[rows] == 0.0 if avoid else torch.ones_like(rows, dtype=torch.bool)
+            x_rows = states[rows].to(torch.float32)
+            act = torch.empty((rows.numel(), a.shape[1]), dtype=torch.float32, device=a.device)
+            if fresh.any():
+                act[fresh] = self._action_of_gradient(x_rows[fresh], grad[rows[fresh]])
+            if (~fresh).any():
+                act[~fresh] = self.safe_action(states[rows[~fresh]], tau[~fresh])
+            applied[rows] = act
         new_elapsed = torch.where(fallback, started + self.dt, nan)
         return applied, FilterInfo(active=moved | fallback, lookahead_value=value,
                                    backup_tau=backup_tau, agent_action=a, applied_action=applied,
