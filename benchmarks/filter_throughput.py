@@ -16,7 +16,8 @@ width=512, depth=3, seed=0)``, with level 0) and each number of envs ``N``:
 * ``ratio = filtered / value_and_gradient`` (switch mode's one value query on all rows costs
   less than a value-and-gradient pass, so the ratio can exceed 1).
 
-Each figure is the median of ``repeats`` timed repeats after one untimed warm-up call. For
+Each figure is the median of ``repeats`` timed repeats after one untimed warm-up call; the
+network's and the modes' repeats are interleaved (a shared machine's load hits all alike). For
 ``N = 1`` it also times the single-env path: :class:`~safety_filter.SafetyFilterWrapper` against
 the bare env (``gym.make``), steps per second (the single wrapper is switch mode only).
 """
@@ -71,8 +72,12 @@ def median_rate(fn, items: int, repeats: int) -> tuple[float, list[float]]:
 
 
 def vector_rates(name: str, vf, cert, n: int, steps: int, repeats: int, modes) -> dict:
+    """One row of the table. The timed calls are interleaved (per repeat: the network alone, then
+    each mode), so that a load change on a shared machine hits every column alike."""
     env_id = ENV_IDS[name]
     out: dict = {"envs": n}
+    horizon = vf.system.horizon
+    runs, envs = {}, {}
     for mode in modes:
         env = VectorSafetyFilterWrapper(
             gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point"), vf, cert,
@@ -84,24 +89,32 @@ def vector_rates(name: str, vf, cert, n: int, steps: int, repeats: int, modes) -
             for _ in range(steps):
                 obs[0] = env.step(policy(obs[0]))[0]
 
-        start = env.interventions, env.fallbacks, env.steps
-        rate, rates = median_rate(run, n * steps, repeats)
-        done = env.steps - start[2]
-        out[f"filtered_{mode}"] = rate
-        out[f"filtered_{mode}_repeats"] = rates
-        out[f"changed_fraction_{mode}"] = (env.interventions - start[0]) / max(done, 1)
-        out[f"fallback_fraction_{mode}"] = (env.fallbacks - start[1]) / max(done, 1)
-        states = torch.as_tensor(np.asarray(env.unwrapped.states), dtype=torch.float32)
-    horizon = vf.system.horizon
+        runs[mode], envs[mode] = run, env
+    states = torch.as_tensor(np.asarray(envs[modes[0]].unwrapped.states), dtype=torch.float32)
 
     def vg():
         for _ in range(steps):
             with torch.no_grad():
                 vf.value_and_gradient(states, horizon)
 
-    out["value_and_gradient"], out["value_and_gradient_repeats"] = median_rate(
-        vg, n * steps, repeats)
-    for mode in modes:
+    runs = {"value_and_gradient": vg, **runs}
+    for fn in runs.values():  # warm-up
+        fn()
+    start = {m: (e.interventions, e.fallbacks, e.steps) for m, e in envs.items()}
+    rates: dict = {k: [] for k in runs}
+    for _ in range(repeats):
+        for key, fn in runs.items():
+            t0 = time.perf_counter()
+            fn()
+            rates[key].append(n * steps / (time.perf_counter() - t0))
+    out["value_and_gradient"] = statistics.median(rates["value_and_gradient"])
+    out["value_and_gradient_repeats"] = rates["value_and_gradient"]
+    for mode, env in envs.items():
+        done = max(env.steps - start[mode][2], 1)
+        out[f"filtered_{mode}"] = statistics.median(rates[mode])
+        out[f"filtered_{mode}_repeats"] = rates[mode]
+        out[f"changed_fraction_{mode}"] = (env.interventions - start[mode][0]) / done
+        out[f"fallback_fraction_{mode}"] = (env.fallbacks - start[mode][1]) / done
         out[f"ratio_{mode}"] = out[f"filtered_{mode}"] / out["value_and_gradient"]
     return out
 

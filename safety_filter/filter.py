@@ -1,7 +1,9 @@
 """The batched safety-filter core: the switching rule of
-:class:`~safety_filter.wrapper.SafetyFilterWrapper` on ``B`` rows at once, with no Gymnasium in it.
+:class:`~safety_filter.wrapper.SafetyFilterWrapper` on ``B`` rows at once, with no Gymnasium in it,
+and a smooth (control-barrier-function projection) mode beside it (:class:`SafetyFilter`).
 
-For each row ``i`` with state ``x_i`` (``[n]``), agent action ``a_i`` (``[m]``, in ``[-1, 1]``
+The switching rule (``mode="switch"``; with an explicit ``margin`` bit for bit the single
+wrapper's). For each row ``i`` with state ``x_i`` (``[n]``), agent action ``a_i`` (``[m]``, in ``[-1, 1]``
 after clipping) and the env's step ``dt``:
 
 * look-ahead: ``x'_i = Phi(x_i, u(a_i))``, the env's integrator (``substeps`` steps of
@@ -93,7 +95,8 @@ class FilterInfo:
     """Per-row outcome of :meth:`SafetyFilter.filter` (all tensors on the states' device).
 
     * ``active``: ``[B]`` bool, the backup control replaced the agent's action;
-    * ``lookahead_value``: ``[B]``, ``V`` at the state the agent's action leads to (value dtype);
+    * ``lookahead_value``: ``[B]``, ``V`` at the state the agent's action leads to (value dtype;
+      smooth mode: the state the projected action leads to);
     * ``backup_tau``: ``[B]`` float64, the ``tau`` of the backup control, NaN where inactive;
     * ``agent_action``: ``[B, m]`` float32, the agent's action as given (not clipped);
     * ``applied_action``: ``[B, m]`` float32, the action to send to the env;
@@ -141,12 +144,15 @@ class SafetyFilter:
     * reach, the reach set ``{V(x, tau) < delta}`` with ``tau = clip(time_left, 0, T)`` running
       down at rate 1: ``h(x, t) = delta - margin - V(x, tau)``, so ``dV/dt = grad_x V . (f + G u)
       - dV/dtau`` and ``dh/dt >= -gamma h`` reads ``dV/dt <= -gamma (V - delta + margin)``.
-      ``dV/dtau`` is a one-sided finite difference of the network in ``tau``
+      ``dV/dtau`` comes from the value function's ``value_gradient_dtau(x, tau)`` where it has
+      one (the DeepReach networks, :class:`training.NeuralValueFunction`: exact, from the same
+      pass as ``V`` and ``grad V``); otherwise (the bare contract exposes only ``value`` and
+      ``gradient``) it is a one-sided finite difference of ``V`` in ``tau``
       (``(V(x, tau) - V(x, tau'))/(tau - tau')``, ``tau' = tau - k`` or ``tau + k`` inside
-      ``[0, T]``, ``k = T / 100``): the value-function contract exposes only ``value`` and
-      ``gradient``, and the HJB relation ``dV/dtau = min(0, H(x, grad V))`` is only as good as
-      the training residual and wrong where the variational inequality's obstacle term is active;
-      with float32 values the difference's rounding is about ``1e-7 / k``.
+      ``[0, T]``, ``k = T / 100``; with float32 values its rounding is about ``1e-7 / k``). The
+      HJB relation ``dV/dtau = min(0, H(x, grad V))`` is not used: it holds for a learned ``V``
+      only up to the training residual, and not where the obstacle term of the variational
+      inequality is active.
 
     With ``u = c + D a`` (``c = (lo + hi) / 2``, ``D = diag((hi - lo) / 2)``, box control sets
     only) the condition is the half-space ``w . a >= b`` with, avoid,
@@ -401,11 +407,16 @@ class SafetyFilter:
         gradient in the value dtype), so that ``w . a >= b`` is ``dh/dt >= -gamma h``."""
         x = states.to(torch.float32)
         t = torch.as_tensor(tau, device=x.device).to(torch.float32)
-        with torch.no_grad():
-            v, grad = self.value_function.value_and_gradient(x, t)
         avoid = self.system.mode == "avoid"
         dv_dtau = torch.zeros(x.shape[0], dtype=torch.float64, device=x.device)
-        if not avoid:
+        exact_dtau = hasattr(self.value_function, "value_gradient_dtau")
+        with torch.no_grad():
+            if not avoid and exact_dtau:
+                v, grad, dv = self.value_function.value_gradient_dtau(x, t)
+                dv_dtau = dv.to(torch.float64)
+            else:
+                v, grad = self.value_function.value_and_gradient(x, t)
+        if not avoid and not exact_dtau:
             horizon = float(self.system.horizon)
             k = horizon / 100.0
             t64 = torch.as_tensor(tau, dtype=torch.float64, device=x.device).expand(x.shape[0])

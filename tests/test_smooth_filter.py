@@ -212,3 +212,30 @@ def test_vector_cost_env_and_errors(avoid_model):
         e = CostInfoEnv(gym.make(AVOID))
         e.reset(seed=0)
         e.step(np.zeros(1, np.float32))
+
+
+def test_reach_dtau_exact_and_finite_difference_agree():
+    """The reach barrier's ``dV/dtau``: the network's exact ``value_gradient_dtau`` and the finite
+    difference used for bare value functions give the same half-space up to the difference's
+    error (``b`` within 0.05 where its median size is several units), and the term matters."""
+    vf, cert = load_verified("dubins3d-reach")
+    f = SafetyFilter(vf, cert, 0.0, "smooth", dt=0.02)
+    gen = torch.Generator().manual_seed(0)
+    x = vf.system.sample_domain(2000, generator=gen).double()
+    tau = torch.rand(2000, generator=gen).double() * vf.system.horizon
+    w1, b1, _, _ = f.barrier_halfspace(x, tau)
+
+    class Bare:  # the value-function contract only: no value_gradient_dtau
+        system = vf.system
+
+        def value(self, x, t):
+            return vf.value(x, t)
+
+        def value_and_gradient(self, x, t):
+            return vf.value_and_gradient(x, t)
+
+    f.value_function = Bare()
+    w2, b2, _, _ = f.barrier_halfspace(x, tau)
+    assert torch.equal(w1, w2) and float((b1 - b2).abs().max()) < 0.05
+    _, _, dv = vf.value_gradient_dtau(x.float(), tau.float())
+    assert float(dv.abs().max()) > 0.5  # a real tau term, not a vacuous comparison
