@@ -237,5 +237,6 @@ def test_reach_dtau_exact_and_finite_difference_agree():
     f.value_function = Bare()
     w2, b2, _, _ = f.barrier_halfspace(x, tau)
     assert torch.equal(w1, w2) and float((b1 - b2).abs().max()) < 0.05
-    _, _, dv = vf.value_gradient_dtau(x.float(), tau.float())
+    with torch.no_grad():
+        _, _, dv = vf.value_gradient_dtau(x.float(), tau.float())
     assert float(dv.abs().max()) > 0.5  # a real tau term, not a vacuous comparison
