@@ -10,7 +10,8 @@ agent (:func:`safety_filter.vector.vector_pursuit_policy`) bare and behind
 :class:`~safety_filter.VectorSafetyFilterWrapper`: switch mode at margin 0, at the demo's margin
 0.02 and at the derived default margin (``margin=None``: the one-step value change,
 :class:`~safety_filter.filter.SafetyFilter`), and smooth mode (default ``gamma``) at margin 0.02
-and at the default margin. It records collisions (episodes with ``cost > 0`` on some step),
+and at the default margin, and smooth mode at the default margin for each of ``--gammas``.
+It records collisions (episodes with ``cost > 0`` on some step),
 successes, changed row-steps (``interventions``), fallbacks to the backup control, the mean
 change ``||applied - agent||`` per row-step and per changed row-step, and wall time.
 ``collision_upper_95`` / ``collision_upper_1e-6`` are one-sided Clopper-Pearson upper
@@ -46,7 +47,7 @@ MODELS = {"dubins3d-avoid": "hj_envs/Dubins3DAvoid-v0",
 MARGINS = (0.0, 0.02)
 
 
-def run(name: str, env_id: str, episodes: int, seed: int) -> dict:
+def run(name: str, env_id: str, episodes: int, seed: int, gammas: tuple[float, ...] = ()) -> dict:
     vf, cert = load_verified(name)
 
     def make():
@@ -79,6 +80,10 @@ def run(name: str, env_id: str, episodes: int, seed: int) -> dict:
         rec[key] = out = measure(env)
         out.update(mode=mode, margin=env.margin, margin_source=env.margin_source,
                    gamma=env.filter.gamma, build_seconds=round(build, 3))
+    for gamma in gammas:  # smooth mode's rate, at the default margin
+        env = VectorSafetyFilterWrapper(make(), vf, cert, mode="smooth", gamma=gamma)
+        rec[f"smooth_default_margin_gamma_{gamma:g}"] = out = measure(env)
+        out.update(mode="smooth", margin=env.margin, gamma=gamma)
     return rec
 
 
@@ -87,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=4096)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--gammas", type=float, nargs="*", default=[1.0, 2.5, 10.0, 20.0, 40.0, 100.0],
+                   help="extra smooth-mode rates (1/s) at the default margin")
     p.add_argument("--out", default=str(ROOT / "benchmarks/results/vector_filter_demo.json"))
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -94,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                "device": "cpu", "platform": platform.platform(), "torch": torch.__version__,
                "agent": "safety_filter.vector.vector_pursuit_policy (gain 3)", "models": {}}
     for name, env_id in MODELS.items():
-        results["models"][name] = rec = run(name, env_id, args.episodes, args.seed)
+        results["models"][name] = rec = run(name, env_id, args.episodes, args.seed,
+                                                  tuple(args.gammas))
         for key, val in rec.items():
             if isinstance(val, dict):
                 print(f"{name:24s} {key:24s} collisions {val['failures']:5d}/{val['episodes']}  "
