@@ -43,9 +43,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from hj_envs.integrators import INTEGRATORS
 from hj_envs.ops import FloatOps
 from hj_envs.value import ValueFunction
+from safety_filter.filter import SafetyFilter
 
 __all__ = ["SafetyFilterWrapper", "delta_from_certificate"]
 
@@ -98,13 +98,30 @@ class SafetyFilterWrapper(gym.Wrapper):
         value_function: anything meeting the value-function contract, for ``env``'s system.
         certificate: the verified level (see :func:`delta_from_certificate`).
         margin: how far inside the certified level the look-ahead state must stay for the agent's
-            action to pass (value units; default 0).
+            action to pass (value units; default 0; None: the core's derived margin,
+            :meth:`~safety_filter.filter.SafetyFilter.default_margin`).
         band: a band certificate (:mod:`safety_filter.band`: a band dict or a band file), or
             None to use the certificate's own ``band`` field when it has one, or False to ignore
             bands. When the band failed more often than its epsilon, its certificate raised the
             level inside the band; the filter then switches at that band-specific level
             (``self.delta``; ``self.certified_delta`` keeps delta-hat), so its plans start in a
             band that showed at most ``k`` failures in ``N_b`` samples.
+        filter_kwargs: further options of the core,
+            :meth:`SafetyFilter.for_env <safety_filter.filter.SafetyFilter.for_env>` (``mode``,
+            ``gamma``, ``margin_samples``, ...), passed through unchanged.
+
+        float_path: in ``"switch"`` mode, run the look-ahead on Python floats (the env's own
+            integrator) instead of the core's tensors: the same decisions, values and actions
+            bit for bit (tested), about 2x the filtered steps per second
+            (``benchmarks/results/single_filter_speed.json``). False: every step through
+            :meth:`SafetyFilter.filter <safety_filter.filter.SafetyFilter.filter>`.
+
+    The wrapper is a shell over :class:`~safety_filter.filter.SafetyFilter` (``self.filter``): the
+    core owns the levels, the margin, the pass test's constants and the backup control; a step
+    filters one row (``B = 1``; the env's float64 state, its ``time_to_go``, the running plan's
+    elapsed time) and sends the row's applied action to the env. In modes other than
+    ``"switch"`` (every step through the core) ``info`` also has ``filter_fallback`` and
+    ``filter_infeasible`` (:class:`~safety_filter.filter.FilterInfo`).
 
     What the filter guarantees with a band certificate (each statement with probability
     ``1 - beta``, jointly ``1 - 2 beta``; by volume; for the certificate's rollouts): at most
@@ -117,82 +134,58 @@ class SafetyFilterWrapper(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, value_function: ValueFunction, certificate: Any,
-                 margin: float = 0.0, band: Any = None):
+                 margin: float | None = 0.0, band: Any = None, float_path: bool = True,
+                 **filter_kwargs: Any):
         super().__init__(env)
         base = env.unwrapped
         for attr in ("system", "task", "state", "time_to_go"):
             if not hasattr(base, attr):
                 raise TypeError("SafetyFilterWrapper needs an hj_envs ReachabilityEnv underneath")
-        if not value_function.system.same_as(base.system):
-            raise ValueError(f"value function is for {value_function.system.spec()}, the env's "
-                             f"system is {base.system.spec()}")
-        if not np.isfinite(margin) or margin < 0:
-            raise ValueError(f"margin must be finite and >= 0, got {margin}")
+        self.filter = SafetyFilter.for_env(env, value_function, certificate, margin, band=band,
+                                           **filter_kwargs)
+        core = self.filter
         self.value_function = value_function
-        self.delta = self.certified_delta = delta_from_certificate(certificate, value_function)
-        self.band_delta = None
-        if band is not False:
-            from safety_filter.band import filter_level  # noqa: PLC0415
-
-            level = filter_level(certificate, band)
-            if level is not None:
-                avoid = base.system.mode == "avoid"
-                if (level < self.delta) if avoid else (level > self.delta):
-                    raise ValueError(f"band level {level} lies outside the certified level "
-                                     f"{self.delta}: it belongs to another certificate")
-                self.delta = self.band_delta = float(level)
-        self.margin = float(margin)
+        self.delta, self.certified_delta, self.band_delta = (
+            core.delta, core.certified_delta, core.band_delta)
+        self.margin = core.margin
         self.system = base.system
-        self._integrate = INTEGRATORS[base.integrator]
-        self._h, self._substeps = base.task.dt / base.substeps, base.substeps
         self.interventions = 0
         self.steps = 0
         self._backup_elapsed: float | None = None  # time into the current backup plan (avoid)
-        self._control_lo, self._control_hi = (np.asarray(b, dtype=np.float64)
-                                              for b in self.system.control_set.bounds)
+        self.float_path = bool(float_path)
 
     # ------------------------------------------------------------------ value queries
-    def _tau(self, after_step: bool) -> float:
-        base = self.env.unwrapped
-        if self.system.mode == "avoid":
-            return self.system.horizon
-        tau = base.time_to_go - (base.task.dt if after_step else 0.0)
-        return min(max(tau, 0.0), self.system.horizon)
-
-    def _value(self, s: list[float], tau: float) -> float:
-        x = torch.tensor([s], dtype=torch.float32)
-        with torch.no_grad():
-            return float(self.value_function.value(x, tau)[0])
-
-    def _lookahead(self, s: list[float], u: list[float]) -> list[float]:
-        for _ in range(self._substeps):
-            s = self._integrate(self.system, s, u, self._h, FloatOps)
-        return s
-
-    def _passes(self, value: float) -> bool:
-        if self.system.mode == "avoid":
-            return value > self.delta + self.margin
-        return value < self.delta - self.margin
-
     def _backup_tau(self) -> float:
         """``tau`` of the safe control now: the backup plan's time left (avoid), the task's (reach)."""
+        horizon = float(self.system.horizon)
         if self.system.mode == "avoid":
-            elapsed = self._backup_elapsed or 0.0
-            return max(self.system.horizon - elapsed, 0.0)
-        return self._tau(False)
+            return max(horizon - (self._backup_elapsed or 0.0), 0.0)
+        return min(max(float(self.env.unwrapped.time_to_go), 0.0), horizon)
+
+    def _plan_elapsed(self) -> float:
+        """The running plan's elapsed time for the core (NaN: no plan). An avoid plan's ``tau`` is
+        :meth:`_backup_tau` (a hook: a subclass or test may swap in another schedule, e.g. the
+        stationary ``tau = T``); the core gets ``_backup_elapsed`` itself when the hook gives
+        the verified schedule ``max(T - elapsed, 0)``, bit for bit, else ``T - hook``."""
+        if self._backup_elapsed is None:
+            return float("nan")
+        if self.system.mode != "avoid":
+            return self._backup_elapsed
+        horizon = float(self.system.horizon)
+        tau = self._backup_tau()
+        if tau == max(horizon - self._backup_elapsed, 0.0):
+            return self._backup_elapsed
+        return horizon - tau
 
     def safe_action(self, state: np.ndarray | None = None, tau: float | None = None) -> np.ndarray:
         """The optimal safe control ``u*(x, grad V(x, tau))`` at ``state`` (default: the env's), as
-        an action in [-1, 1]; ``tau`` defaults to the current backup plan's (module docstring)."""
+        an action in [-1, 1] (float32 ``[m]``); ``tau`` defaults to the current backup plan's
+        (module docstring). :meth:`SafetyFilter.safe_action` on one row."""
         base = self.env.unwrapped
         s = base.state if state is None else np.asarray(state, dtype=np.float64)
-        x = torch.tensor(s[None], dtype=torch.float32)
+        x = torch.as_tensor(np.asarray(s, dtype=np.float64)[None])
         tau = self._backup_tau() if tau is None else float(tau)
-        with torch.no_grad():
-            _, grad = self.value_function.value_and_gradient(x, tau)
-        u = self.system.optimal_control(x, grad)[0].double().numpy()
-        lo, hi = self._control_lo, self._control_hi
-        return np.clip(2.0 * (u - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
+        return self.filter.safe_action(x, tau)[0].numpy()
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, **kwargs):
@@ -205,25 +198,75 @@ class SafetyFilterWrapper(gym.Wrapper):
         if not getattr(self, "_reset_done", False):
             raise gym.error.ResetNeeded("SafetyFilterWrapper: call reset() before step()")
         base = self.env.unwrapped
-        s = base.state.tolist()
-        agent_action = np.asarray(action, dtype=np.float32)
-        nxt = self._lookahead(s, base.control_of(agent_action))
-        value = self._value(nxt, self._tau(True))
-        active = not self._passes(value)
-        backup_tau = None
-        if active:
-            if self._backup_elapsed is None:
-                self._backup_elapsed = 0.0  # a new plan from the last state that passed
-            backup_tau = self._backup_tau()
-            applied = self.safe_action(tau=backup_tau)
-            self._backup_elapsed += base.task.dt
+        m = self.system.control_dim
+        if np.shape(action) != (m,):
+            raise ValueError(f"action must have shape ({m},) like the action space, got shape "
+                             f"{np.shape(action)}")
+        arr = np.asarray(action)
+        if arr.dtype.kind not in "fiu" or not np.isfinite(arr).all():
+            self.filter.check_actions(arr[None], 1)  # raises the core's error for this input
+        with np.errstate(over="ignore"):
+            agent = arr.astype(np.float32)
+        if not np.isfinite(agent).all():  # finite float64 beyond float32's range
+            self.filter.check_actions(agent[None], 1)
+        if self.float_path and self.filter.mode == "switch":
+            applied, active, value, tau, extra = self._step_floats(base, agent)
         else:
-            self._backup_elapsed = None
-            applied = agent_action
+            applied, active, value, tau, extra = self._step_core(base, agent)
         applied = np.array(applied, dtype=np.float32, copy=True)
         obs, reward, terminated, truncated, info = self.env.step(applied)
         self.steps += 1
         self.interventions += int(active)
-        info = dict(info, filter_active=active, agent_action=agent_action,
-                    applied_action=applied.copy(), lookahead_value=value, backup_tau=backup_tau)
+        info = dict(info, filter_active=active, agent_action=agent.copy(),
+                    applied_action=applied.copy(), lookahead_value=value, backup_tau=tau, **extra)
         return obs, reward, terminated, truncated, info
+
+    def _step_core(self, base: Any, agent: np.ndarray
+                   ) -> tuple[np.ndarray, bool, float, float | None, dict]:
+        """The core on one row: ``(applied [m], active, lookahead value, backup tau or None,
+        extra info)``; updates the plan."""
+        applied_t, finfo = self.filter.filter(
+            torch.as_tensor(np.asarray(base.state, dtype=np.float64)[None]),
+            torch.as_tensor(agent[None]),
+            torch.tensor([float(base.time_to_go)], dtype=torch.float64),
+            torch.tensor([self._plan_elapsed()], dtype=torch.float64))
+        new_elapsed = float(finfo.plan_elapsed[0])
+        self._backup_elapsed = None if np.isnan(new_elapsed) else new_elapsed
+        tau = float(finfo.backup_tau[0])
+        extra = {}
+        if self.filter.mode != "switch":
+            extra = {"filter_fallback": bool(finfo.fallback[0]),
+                     "filter_infeasible": bool(finfo.infeasible[0])}
+        return (applied_t[0].numpy(), bool(finfo.active[0]), float(finfo.lookahead_value[0]),
+                None if np.isnan(tau) else tau, extra)
+
+    def _step_floats(self, base: Any, agent: np.ndarray
+                     ) -> tuple[np.ndarray, bool, float, float | None, dict]:
+        """The switching rule on one row with the look-ahead on Python floats (the env's own
+        integrator and control map: no tiny tensors), the core's level, margin and backup
+        control; ``tests/test_sb3_filter.py`` pins it to :meth:`_step_core` bit for bit."""
+        core = self.filter
+        s = base.state.tolist()
+        u = base.control_of(agent)
+        h = core.dt / core.substeps
+        for _ in range(core.substeps):
+            s = core._integrate(self.system, s, u, h, FloatOps)
+        horizon = float(self.system.horizon)
+        if self.system.mode == "avoid":
+            tau_next = horizon
+        else:
+            tau_next = min(max(float(base.time_to_go) - core.dt, 0.0), horizon)
+        with torch.no_grad():
+            value = float(self.value_function.value(torch.tensor([s], dtype=torch.float32),
+                                                    tau_next)[0])
+        passes = (value > core.delta + core.margin if self.system.mode == "avoid"
+                  else value < core.delta - core.margin)
+        if passes:
+            self._backup_elapsed = None
+            return agent, False, value, None, {}
+        if self._backup_elapsed is None:
+            self._backup_elapsed = 0.0  # a new plan from the last state that passed
+        tau = self._backup_tau()
+        applied = self.safe_action(tau=tau)
+        self._backup_elapsed += core.dt
+        return applied, True, value, tau, {}

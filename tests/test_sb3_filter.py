@@ -326,3 +326,30 @@ def test_hjr_rl_sac_applied_action_and_bad_flags(tmp_path, capsys):
                       (["--override-penalty", "-1"], "--override-penalty")]:
         assert main(["rl", "dubins3d-avoid", *argv]) != 0
         assert msg in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, env_id", [("dubins3d-avoid", AVOID),
+                                          ("dubins3d-reach", "hj_envs/Dubins3DReach-v0")])
+def test_single_wrapper_float_path_equals_its_core_path(name, env_id):
+    """The single wrapper's float look-ahead (``float_path=True``) and the core on one row
+    (``float_path=False``) make the same decisions, values, backup taus and actions, bit for bit,
+    over episodes with resets (the shell's fast path is not another rule)."""
+    vf, cert = load_verified(name)
+    fast, slow = (SafetyFilterWrapper(_Record(gym.make(env_id)), vf, cert, margin=0.01,
+                                      float_path=f) for f in (True, False))
+    rng = np.random.default_rng(4)
+    fast.reset(seed=2), slow.reset(seed=2)
+    active = 0
+    for _ in range(300):
+        a = rng.uniform(-1.2, 1.2, size=1).astype(np.float32)
+        of, rf, tf, uf, inf_f = fast.step(a)
+        os_, rs, ts, us, inf_s = slow.step(a)
+        assert np.array_equal(fast.env.received[-1], slow.env.received[-1])
+        assert np.array_equal(of, os_) and (rf, tf, uf) == (rs, ts, us)
+        for key in ("filter_active", "lookahead_value", "backup_tau"):
+            assert inf_f[key] == inf_s[key], key
+        assert fast._backup_elapsed == slow._backup_elapsed
+        active += inf_f["filter_active"]
+        if tf or uf:
+            fast.reset(), slow.reset()
+    assert active > 10
