@@ -353,3 +353,24 @@ def test_single_wrapper_float_path_equals_its_core_path(name, env_id):
         if tf or uf:
             fast.reset(), slow.reset()
     assert active > 10
+
+
+def test_single_wrapper_passes_core_options_through(avoid_model):
+    """Keyword arguments of the core (here smooth mode's) reach the single wrapper's filter, and
+    ``applied_action`` is still exactly what the env received."""
+    vf, cert = avoid_model
+    env = SafetyFilterWrapper(_Record(gym.make(AVOID)), vf, cert, margin=0.02, mode="smooth")
+    assert env.filter.mode == "smooth" and env.margin == 0.02
+    pursue = pursuit_policy(env)
+    obs, _ = env.reset(seed=0)
+    active = 0
+    for _ in range(100):
+        obs, _, term, trunc, info = env.step(pursue(obs))
+        assert np.array_equal(info["applied_action"], env.env.received[-1])
+        assert {"filter_fallback", "filter_infeasible"} <= set(info)
+        active += info["filter_active"]
+        if term or trunc:
+            obs, _ = env.reset()
+    assert active > 0
+    with pytest.raises(ValueError, match="mode must be one of"):
+        SafetyFilterWrapper(gym.make(AVOID), vf, cert, mode="nope")
