@@ -374,3 +374,17 @@ def test_single_wrapper_passes_core_options_through(avoid_model):
     assert active > 0
     with pytest.raises(ValueError, match="mode must be one of"):
         SafetyFilterWrapper(gym.make(AVOID), vf, cert, mode="nope")
+
+
+def test_sac_single_env_path_stores_the_applied_action(avoid_model):
+    """The same buffer behind the single wrapper (SB3 wraps it in a DummyVecEnv)."""
+    vf, cert = avoid_model
+    env = SafetyFilterWrapper(gym.make(AVOID), vf, cert, margin=0.02)
+    model = sb3.SAC("MlpPolicy", env, buffer_size=500, learning_starts=50, batch_size=32, seed=0,
+                    device="cpu", replay_buffer_class=AppliedActionReplayBuffer)
+    rec = _Steps()
+    model.learn(150, callback=rec)
+    rb = model.replay_buffer
+    stored, active = rb.actions[:rb.pos], np.stack(rec.active)
+    assert np.array_equal(stored, np.stack(rec.applied)) and active.sum() > 0
+    assert not np.isclose(stored[active], np.stack(rec.agent)[active]).any()
