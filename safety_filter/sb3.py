@@ -13,9 +13,10 @@ batched backup query per step). It keeps SB3's conventions:
   feed SB3's ``ep_rew_mean``/``ep_len_mean``/``success_rate`` (as its ``Monitor`` does);
 * every ``infos[i]`` has the env's ``cost``, ``success``, ``failure``, ``out_of_bounds`` and the
   filter's keys, as the single :class:`~safety_filter.wrapper.SafetyFilterWrapper` reports them:
-  ``filter_active`` (bool), ``agent_action`` and ``applied_action`` (float32 ``[m]``;
-  ``applied_action`` is exactly what the env received), ``lookahead_value`` and ``backup_tau``
-  (floats; NaN where the single wrapper reports None, and everywhere without a filter).
+  ``filter_active`` and ``filter_fallback`` (bool), ``agent_action`` and ``applied_action``
+  (float32 ``[m]``; ``applied_action`` is exactly what the env received), ``lookahead_value``
+  and ``backup_tau`` (floats; NaN where the single wrapper reports None, and everywhere without a
+  filter).
 
 Rows follow the single wrapper's rule with the same-step reset: a reset row starts with no backup
 plan. :class:`SafetyStatsCallback` logs the filter's intervention rate, the cost rate and failed
@@ -185,10 +186,12 @@ class NativeVecEnv(VecEnv):
             self.plan_elapsed = finfo.plan_elapsed.clone()
             applied = applied_t.cpu().numpy()
             active = finfo.active.cpu().numpy()
+            fallback = finfo.fallback.cpu().numpy()
             value = finfo.lookahead_value.double().cpu().numpy()
             backup_tau = finfo.backup_tau.cpu().numpy()
         else:
             applied, active = agent.numpy().copy(), np.zeros(n, dtype=bool)
+            fallback = active
             value, backup_tau = nan, nan
         obs, reward, term, trunc, vinfo = self.venv.step(applied)
         obs = np.array(obs, dtype=np.float32)
@@ -209,7 +212,8 @@ class NativeVecEnv(VecEnv):
             info: dict[str, Any] = {"cost": float(cost[i])}
             for k in env_keys:
                 info[k] = bool(vinfo[k][i])
-            info.update(filter_active=bool(active[i]), agent_action=agent_np[i].copy(),
+            info.update(filter_active=bool(active[i]), filter_fallback=bool(fallback[i]),
+                        agent_action=agent_np[i].copy(),
                         applied_action=applied[i].copy(), lookahead_value=float(value[i]),
                         backup_tau=float(backup_tau[i]))
             infos.append(info)

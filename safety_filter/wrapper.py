@@ -119,9 +119,9 @@ class SafetyFilterWrapper(gym.Wrapper):
     The wrapper is a shell over :class:`~safety_filter.filter.SafetyFilter` (``self.filter``): the
     core owns the levels, the margin, the pass test's constants and the backup control; a step
     filters one row (``B = 1``; the env's float64 state, its ``time_to_go``, the running plan's
-    elapsed time) and sends the row's applied action to the env. In modes other than
-    ``"switch"`` (every step through the core) ``info`` also has ``filter_fallback`` and
-    ``filter_infeasible`` (:class:`~safety_filter.filter.FilterInfo`).
+    elapsed time) and sends the row's applied action to the env. Modes other than ``"switch"``
+    run every step through the core. ``info`` also has ``filter_fallback`` (the backup control
+    was applied: ``filter_active`` itself in switch mode; :class:`~safety_filter.filter.FilterInfo`).
 
     What the filter guarantees with a band certificate (each statement with probability
     ``1 - beta``, jointly ``1 - 2 beta``; by volume; for the certificate's rollouts): at most
@@ -233,10 +233,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         new_elapsed = float(finfo.plan_elapsed[0])
         self._backup_elapsed = None if np.isnan(new_elapsed) else new_elapsed
         tau = float(finfo.backup_tau[0])
-        extra = {}
-        if self.filter.mode != "switch":
-            extra = {"filter_fallback": bool(finfo.fallback[0]),
-                     "filter_infeasible": bool(finfo.infeasible[0])}
+        extra = {"filter_fallback": bool(finfo.fallback[0])}
         return (applied_t[0].numpy(), bool(finfo.active[0]), float(finfo.lookahead_value[0]),
                 None if np.isnan(tau) else tau, extra)
 
@@ -263,10 +260,10 @@ class SafetyFilterWrapper(gym.Wrapper):
                   else value < core.delta - core.margin)
         if passes:
             self._backup_elapsed = None
-            return agent, False, value, None, {}
+            return agent, False, value, None, {"filter_fallback": False}
         if self._backup_elapsed is None:
             self._backup_elapsed = 0.0  # a new plan from the last state that passed
         tau = self._backup_tau()
         applied = self.safe_action(tau=tau)
         self._backup_elapsed += core.dt
-        return applied, True, value, tau, {}
+        return applied, True, value, tau, {"filter_fallback": True}

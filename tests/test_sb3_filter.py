@@ -29,8 +29,8 @@ from safety_filter.sb3 import (  # noqa: E402
 
 torch.set_num_threads(1)
 AVOID = "hj_envs/Dubins3DAvoid-v0"
-FILTER_KEYS = {"filter_active", "agent_action", "applied_action", "lookahead_value", "backup_tau",
-               "cost", "success", "failure", "out_of_bounds"}
+FILTER_KEYS = {"filter_active", "filter_fallback", "agent_action", "applied_action",
+               "lookahead_value", "backup_tau", "cost", "success", "failure", "out_of_bounds"}
 
 
 @pytest.fixture(scope="module")
@@ -346,7 +346,7 @@ def test_single_wrapper_float_path_equals_its_core_path(name, env_id):
         os_, rs, ts, us, inf_s = slow.step(a)
         assert np.array_equal(fast.env.received[-1], slow.env.received[-1])
         assert np.array_equal(of, os_) and (rf, tf, uf) == (rs, ts, us)
-        for key in ("filter_active", "lookahead_value", "backup_tau"):
+        for key in ("filter_active", "filter_fallback", "lookahead_value", "backup_tau"):
             assert inf_f[key] == inf_s[key], key
         assert fast._backup_elapsed == slow._backup_elapsed
         active += inf_f["filter_active"]
@@ -367,7 +367,7 @@ def test_single_wrapper_passes_core_options_through(avoid_model):
     for _ in range(100):
         obs, _, term, trunc, info = env.step(pursue(obs))
         assert np.array_equal(info["applied_action"], env.env.received[-1])
-        assert {"filter_fallback", "filter_infeasible"} <= set(info)
+        assert FILTER_KEYS <= set(info)
         active += info["filter_active"]
         if term or trunc:
             obs, _ = env.reset()
