@@ -28,21 +28,17 @@ actions are ``float32`` (the action space's dtype) and the action map runs in fl
 difference left is the elementwise math library (torch's ``sin``/``cos`` against Python's
 ``math``), which can differ in the last bit.
 
-Not yet done (issue 9): :class:`~safety_filter.wrapper.SafetyFilterWrapper` still carries its own
-copy of the rule. Making it a shell over this core takes: build ``SafetyFilter.for_env(env, ...)``
-in its ``__init__`` (keeping ``delta``/``certified_delta``/``band_delta``/``margin`` attributes);
-in ``step`` call ``filter(state[None] (float64), action[None], [time_to_go], [elapsed])`` and keep
-``_backup_elapsed`` as the returned ``plan_elapsed`` (NaN <-> None); keep ``safe_action(state,
-tau)`` as a call to :meth:`SafetyFilter.safe_action`; move :func:`delta_from_certificate` here so
-the core imports no Gymnasium (it now imports it lazily from ``wrapper.py``); add
-``info["applied_action"]`` (DESIGN.md lists it, the single wrapper does not set it yet); and
-profile the single-env step (the wrapper integrates the look-ahead on Python floats, ~50x faster
-than tiny tensors, :mod:`hj_envs.ops`), whose speed a tensor core would cost unless it keeps a
-float path for ``B = 1``. ``tests/test_vector_filter.py`` pins the equality either way.
+:class:`~safety_filter.wrapper.SafetyFilterWrapper` (one env) is a shell over this core: it keeps
+a Python-float look-ahead for switch mode (pinned bit for bit to the core path by a test; about
+twice as fast as tiny tensors, ``benchmarks/single_filter_speed.py``) and takes the level, margin
+and backup control from here. :func:`delta_from_certificate` lives here, so the core needs no
+Gymnasium.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,6 +62,45 @@ DEFAULT_GAMMA_DT = 0.25
 
 
 
+def delta_from_certificate(certificate: Any, value_function: ValueFunction | None = None) -> float:
+    """The verified level from a certificate: a number, a
+    :class:`~safety_filter.verify.VerificationResult`, a certificate dict, or the path of a
+    certificate JSON file. A certificate file or dict must be intact (its integrity digest is
+    checked: an edited field is refused by name) and certified (an uncertified, non-converged
+    result is refused) and, when it records a binding and ``value_function`` is given, bound to
+    exactly that value function and its system."""
+    from safety_filter.certificate import SCHEMA, check_binding, check_record, load_certificate
+
+    bound = False  # binding already checked
+    if isinstance(certificate, (str, os.PathLike)):
+        certificate = load_certificate(certificate, value_function)
+        bound = value_function is not None
+    if isinstance(certificate, (int, float)):
+        delta, record = float(certificate), None
+    elif isinstance(certificate, Mapping):
+        record = certificate
+        if record.get("schema") == SCHEMA:  # a certificate dict: schema, seal and binding
+            check_record(record, "certificate", value_function)
+            bound = value_function is not None
+        delta = float(record["delta"])
+    elif hasattr(certificate, "delta"):
+        record = certificate.to_dict() if hasattr(certificate, "to_dict") else None
+        delta = float(certificate.delta)
+    else:
+        raise TypeError(f"cannot read a certified level from {type(certificate).__name__}")
+    if record is not None:
+        if record.get("certified") is False or (
+                "certified" not in record and record.get("converged") is False):
+            raise ValueError("the verification did not converge: it certifies no level")
+        if (value_function is not None and not bound and "value_function" in record
+                and "system" in record):
+            check_binding(dict(record), value_function)
+    if not np.isfinite(delta):
+        raise ValueError(f"certified level must be finite, got {delta} (a level of -inf/+inf "
+                         "gives the filter no boundary to protect)")
+    return delta
+
+
 def filter_levels(value_function: ValueFunction, certificate: Any, band: Any = None
                   ) -> tuple[float, float, float | None]:
     """``(filter level, certified delta-hat, band level or None)``, chosen exactly as
@@ -73,7 +108,6 @@ def filter_levels(value_function: ValueFunction, certificate: Any, band: Any = N
     (integrity, certified, bound to ``value_function``), and a band level (``band``, or the
     certificate's own ``band`` field when ``band`` is None; ``band=False`` ignores bands) replaces
     delta-hat when it lies on the safe side of it (avoid ``>=``, reach ``<=``)."""
-    from safety_filter.wrapper import delta_from_certificate  # noqa: PLC0415
 
     certified = delta_from_certificate(certificate, value_function)
     level, band_level = certified, None
@@ -182,7 +216,7 @@ class SafetyFilter:
 
     Args:
         value_function: a value function for the env's system (the value-function contract).
-        certificate: the verified level (see :func:`~safety_filter.wrapper.delta_from_certificate`);
+        certificate: the verified level (see :func:`delta_from_certificate`);
             a certificate of another model is refused.
         margin: value units ``>= 0``, or None for the derived default (above).
         mode: ``"switch"`` or ``"smooth"``.

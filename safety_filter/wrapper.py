@@ -35,8 +35,6 @@ passed): the keys of :class:`~safety_filter.vector.VectorSafetyFilterWrapper` an
 
 from __future__ import annotations
 
-import os
-from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -45,48 +43,9 @@ import torch
 
 from hj_envs.ops import FloatOps
 from hj_envs.value import ValueFunction
-from safety_filter.filter import SafetyFilter
+from safety_filter.filter import SafetyFilter, delta_from_certificate
 
 __all__ = ["SafetyFilterWrapper", "delta_from_certificate"]
-
-
-def delta_from_certificate(certificate: Any, value_function: ValueFunction | None = None) -> float:
-    """The verified level from a certificate: a number, a
-    :class:`~safety_filter.verify.VerificationResult`, a certificate dict, or the path of a
-    certificate JSON file. A certificate file or dict must be intact (its integrity digest is
-    checked: an edited field is refused by name) and certified (an uncertified, non-converged
-    result is refused) and, when it records a binding and ``value_function`` is given, bound to
-    exactly that value function and its system."""
-    from safety_filter.certificate import SCHEMA, check_binding, check_record, load_certificate
-
-    bound = False  # binding already checked
-    if isinstance(certificate, (str, os.PathLike)):
-        certificate = load_certificate(certificate, value_function)
-        bound = value_function is not None
-    if isinstance(certificate, (int, float)):
-        delta, record = float(certificate), None
-    elif isinstance(certificate, Mapping):
-        record = certificate
-        if record.get("schema") == SCHEMA:  # a certificate dict: schema, seal and binding
-            check_record(record, "certificate", value_function)
-            bound = value_function is not None
-        delta = float(record["delta"])
-    elif hasattr(certificate, "delta"):
-        record = certificate.to_dict() if hasattr(certificate, "to_dict") else None
-        delta = float(certificate.delta)
-    else:
-        raise TypeError(f"cannot read a certified level from {type(certificate).__name__}")
-    if record is not None:
-        if record.get("certified") is False or (
-                "certified" not in record and record.get("converged") is False):
-            raise ValueError("the verification did not converge: it certifies no level")
-        if (value_function is not None and not bound and "value_function" in record
-                and "system" in record):
-            check_binding(dict(record), value_function)
-    if not np.isfinite(delta):
-        raise ValueError(f"certified level must be finite, got {delta} (a level of -inf/+inf "
-                         "gives the filter no boundary to protect)")
-    return delta
 
 
 class SafetyFilterWrapper(gym.Wrapper):

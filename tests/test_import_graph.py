@@ -45,3 +45,8 @@ def test_no_upward_import(package):
         if up:
             bad.append(f"{path.relative_to(ROOT)} imports {sorted(up)}")
     assert not bad, "\n".join(bad)
+
+
+def test_the_filter_core_has_no_gymnasium_in_it():
+    for name in ("filter.py", "projection.py"):
+        assert "gymnasium" not in _imports(ROOT / "safety_filter" / name), name
