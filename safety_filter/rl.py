@@ -20,25 +20,33 @@ from safety_filter.episodes import episode_succeeded
 
 __all__ = ["AgentInterrupted", "EpisodeCostRecorder", "SafeRLReport", "train_agent"]
 
-EPISODE_FIELDS = ("episode", "return", "cost", "length", "interventions", "success")
+EPISODE_FIELDS = ("episode", "return", "cost", "length", "interventions", "success",
+                  "start_certified")
 
 ALGOS = ("PPO", "SAC")
 
 
 class EpisodeCostRecorder(gym.Wrapper):
-    """Records, per finished episode, its return, summed ``info["cost"]``, length, and filter
-    interventions (``info["filter_active"]``), in ``self.episodes`` (a list of dicts)."""
+    """Records, per finished episode, its return, summed ``info["cost"]``, length, filter
+    interventions (``info["filter_active"]``) and, with ``start_in_set`` (``obs -> bool``, e.g.
+    :func:`safety_filter.starts.in_certified_set` of the filter's certificate), whether it started
+    inside the certified set, in ``self.episodes`` (a list of dicts; ``start_certified`` is None
+    without a classifier)."""
 
-    def __init__(self, env: gym.Env):
+    def __init__(self, env: gym.Env, start_in_set=None):
         super().__init__(env)
         self.episodes: list[dict] = []
         self._ret = self._cost = 0.0
         self._len = self._active = 0
+        self._start_in_set = start_in_set
+        self._start: bool | None = None
 
     def reset(self, **kwargs):
         self._ret = self._cost = 0.0
         self._len = self._active = 0
-        return self.env.reset(**kwargs)
+        obs, info = self.env.reset(**kwargs)
+        self._start = None if self._start_in_set is None else bool(self._start_in_set(obs))
+        return obs, info
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
@@ -49,7 +57,8 @@ class EpisodeCostRecorder(gym.Wrapper):
         if term or trunc:
             self.episodes.append({"return": self._ret, "cost": self._cost, "length": self._len,
                                   "interventions": self._active,
-                                  "success": episode_succeeded(info)})
+                                  "success": episode_succeeded(info),
+                                  "start_certified": self._start})
         return obs, r, term, trunc, info
 
 
@@ -84,7 +93,7 @@ class SafeRLReport:
             w = csv.DictWriter(f, fieldnames=EPISODE_FIELDS)
             w.writeheader()
             for i, e in enumerate(self.episodes):
-                w.writerow({"episode": i, **{k: e[k] for k in EPISODE_FIELDS[1:]}})
+                w.writerow({"episode": i, **{k: e.get(k) for k in EPISODE_FIELDS[1:]}})
         return path
 
     def summary(self, last: int = 20) -> dict:
@@ -98,10 +107,25 @@ class SafeRLReport:
             f"success_last{last}": float(np.mean([e["success"] for e in tail])) if tail else float("nan"),
             "intervention_rate": (sum(e["interventions"] for e in eps)
                                   / max(sum(e["length"] for e in eps), 1)),
+            **_by_start(eps),
             "wall_s": self.wall_s,
             "n_envs": self.n_envs,
             **{f"logged_{k}": v for k, v in self.safety.items()},
         }
+
+
+def _by_start(eps: list[dict]) -> dict:
+    """Episodes and failed episodes from starts inside / outside the certified set (empty when the
+    starts were not classified): a filter can only keep its promise from inside."""
+    known = [e for e in eps if e.get("start_certified") is not None]
+    if not known:
+        return {}
+    inside = [e for e in known if e["start_certified"]]
+    outside = [e for e in known if not e["start_certified"]]
+    return {"episodes_from_certified_starts": len(inside),
+            "failed_from_certified_starts": int(sum(e["cost"] > 0 for e in inside)),
+            "episodes_from_other_starts": len(outside),
+            "failed_from_other_starts": int(sum(e["cost"] > 0 for e in outside))}
 
 
 class _OverridePenalty(gym.Wrapper):
@@ -173,7 +197,13 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
 
             env = SafetyFilterWrapper(env, value_function, certificate, margin=margin,
                                       **filter_kwargs)
-        recorder = EpisodeCostRecorder(env)
+        from safety_filter.starts import in_certified_set
+
+        classify = None
+        if filtered:
+            def classify(obs, vf=value_function, cert=certificate) -> bool:
+                return bool(in_certified_set(vf, cert, np.asarray(obs)[None])[0])
+        recorder = EpisodeCostRecorder(env, classify)
         env = _OverridePenalty(recorder, override_penalty) if override_penalty else recorder
 
         def episodes() -> list[dict]:

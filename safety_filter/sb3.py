@@ -138,6 +138,7 @@ class NativeVecEnv(VecEnv):
         else:
             seed = [int(s) for s in seeds]
         obs, _ = self.venv.reset(seed=seed)
+        self._start_certified = self._classify(np.asarray(obs))
         self._reset_seeds()
         self.plan_elapsed.fill_(float("nan"))
         self._steps[:] = 0
@@ -147,6 +148,16 @@ class NativeVecEnv(VecEnv):
         self._reset_done = True
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return np.asarray(obs, dtype=np.float32)
+
+    def _classify(self, states: np.ndarray) -> np.ndarray:
+        """``[R, n] -> [R]`` object array: whether each start lies in the filter's certified set
+        (:func:`safety_filter.starts.in_certified_set` at the certified level), None unfiltered."""
+        if self.filter is None:
+            return np.full(len(states), None, dtype=object)
+        from safety_filter.starts import in_certified_set
+
+        inside = in_certified_set(self.filter.value_function, self.filter.certified_delta, states)
+        return np.array([bool(v) for v in inside], dtype=object)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -230,8 +241,10 @@ class NativeVecEnv(VecEnv):
                 infos[i]["episode"] = ep
                 infos[i]["is_success"] = success
                 self.episodes.append({"return": ep["r"], "cost": ep["cost"], "length": ep["l"],
-                                      "interventions": ep["interventions"], "success": success})
+                                      "interventions": ep["interventions"], "success": success,
+                                      "start_certified": self._start_certified[i]})
             obs[rows] = self._base.reset_rows(rows)
+            self._start_certified[rows] = self._classify(obs[rows])
             self.plan_elapsed[torch.as_tensor(rows, device=self.device)] = float("nan")
             self._steps[rows] = 0
             self._ret[rows] = self._cost[rows] = 0.0

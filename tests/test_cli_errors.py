@@ -121,7 +121,7 @@ def test_rl_picks_the_model_of_its_env(env, model, tmp_path, capsys):
         d = out / r["label"]
         assert (d / "model.zip").is_file()
         lines = (d / "episodes.csv").read_text().strip().splitlines()
-        assert lines[0] == "episode,return,cost,length,interventions,success"
+        assert lines[0] == "episode,return,cost,length,interventions,success,start_certified"
         assert len(lines) - 1 == r["episodes"] >= 1
 
 

@@ -143,6 +143,12 @@ def _cmd_rl(args: argparse.Namespace) -> int:
               f"({row['failure_rate']:.1%})  return(last20) {row['return_last20']:7.1f}  "
               f"success(last20) {row['success_last20']:.0%}  interventions "
               f"{row['intervention_rate']:.1%}  {row['wall_s']:.0f}s")
+        if "episodes_from_certified_starts" in row:
+            print(f"  {'':12s} from starts inside the certified set: "
+                  f"{row['failed_from_certified_starts']} of "
+                  f"{row['episodes_from_certified_starts']} failed; from the other starts "
+                  f"(no filter can help there): {row['failed_from_other_starts']} of "
+                  f"{row['episodes_from_other_starts']}")
     if out is not None:
         (out / "summary.json").write_text(json.dumps(rows, indent=1))
         print(f"models, episode CSVs and summary.json under {out}"
