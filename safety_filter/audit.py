@@ -16,7 +16,6 @@ as *reproduced up to float rounding* and says by how much; ``exact=True`` requir
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -57,7 +56,7 @@ def verify_arguments(cert: dict) -> dict:
     import torch
 
     from safety_filter.rollout import RolloutConfig
-    from safety_filter.verify import verify
+    from safety_filter.verify import method_arguments
 
     extra = cert.get("extra") or {}
     kw: dict[str, Any] = dict(
@@ -70,14 +69,11 @@ def verify_arguments(cert: dict) -> dict:
     if cert.get("dt_check"):
         kw["dt_tolerance"] = cert["dt_check"]["tolerance"]
         kw["dt_check_on"] = cert["dt_check"].get("sampled_from", "domain")
-    from safety_filter.verify import method_arguments
-
-    params = inspect.signature(verify).parameters
     kw.update(method_arguments(cert))  # "paper" for certificates from before the method field
     sm = cert.get("sample_method")
     if sm == "given":
         kw["n_samples"] = cert["n_samples"]
-    elif sm == "exact" and "exact_n" in params:
+    elif sm == "exact":
         kw["exact_n"] = True
     return kw
 

@@ -106,10 +106,10 @@ def seal(record: Mapping, private_key: Any = None) -> dict:
     return out
 
 
-def sign_certificate(record: Mapping, private_key: Any) -> dict:
-    """A sealed ``record`` signed with ``private_key``; its integrity is checked first, so only an
-    intact certificate can be signed."""
-    check_integrity(record)
+def sign_certificate(record: Mapping, private_key: Any, where: str = "certificate") -> dict:
+    """A sealed ``record`` signed with ``private_key``; it is checked first (:func:`check_record`:
+    schema, fields, integrity), so only an intact certificate can be signed."""
+    check_record(record, where)
     return seal(record, private_key)
 
 

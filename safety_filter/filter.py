@@ -392,6 +392,7 @@ class SafetyFilter:
         a = self.check_actions(actions, b).to(dev)
         avoid = self.system.mode == "avoid"
         horizon = float(self.system.horizon)
+        t_left: torch.Tensor | None = None
         if avoid:
             tau_next: torch.Tensor | float = horizon
         else:
@@ -409,28 +410,38 @@ class SafetyFilter:
                 raise ValueError(f"plan_elapsed must have shape ({b},), got {tuple(elapsed.shape)}")
 
         if self.mode == "smooth":
-            return self._filter_smooth(states, a, tau_next, None if avoid else t_left, elapsed)
+            return self._filter_smooth(states, a, tau_next, t_left, elapsed)
         nxt = self.lookahead(states, self.control_of(a))
         with torch.no_grad():
             value = self.value_function.value(nxt.to(torch.float32), tau_next)
         active = ~self.passes(value)
-        started = torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
-        nan = torch.full_like(elapsed, float("nan"))
-        backup_tau = nan.clone()
         applied = a.clone()
-        rows = torch.nonzero(active).flatten()
+        rows, started, tau, backup_tau, new_elapsed = self._backup_plan(active, elapsed, t_left)
         if rows.numel():
-            if avoid:
-                tau = (horizon - started[rows]).clamp(min=0.0)
-            else:
-                tau = t_left[rows].clamp(0.0, horizon)
-            backup_tau[rows] = tau
             applied[rows] = self.safe_action(states[rows], tau)
-        new_elapsed = torch.where(active, started + self.dt, nan)
         return applied, FilterInfo(active=active, lookahead_value=value, backup_tau=backup_tau,
                                    agent_action=a, applied_action=applied,
                                    plan_elapsed=new_elapsed, fallback=active,
                                    infeasible=torch.zeros_like(active))
+
+    def _backup_plan(self, backup: torch.Tensor, elapsed: torch.Tensor,
+                     t_left: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+        """The backup plan of the rows ``backup`` (``[B]`` bool) marks, from ``elapsed`` (``[B]``,
+        NaN: no plan) and, for reach, ``t_left`` (``[B]``; None for avoid):
+        ``(rows [R], started [B], tau [R], backup_tau [B] (NaN elsewhere), new_elapsed [B])``.
+        Avoid: a plan starts at ``s = 0`` and runs ``tau = max(T - s, 0)``; reach:
+        ``tau = clip(time_left, 0, T)``. ``new_elapsed`` is ``s + dt`` on backup rows, else NaN."""
+        horizon = float(self.system.horizon)
+        started = torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
+        nan = torch.full_like(elapsed, float("nan"))
+        backup_tau = nan.clone()
+        rows = torch.nonzero(backup).flatten()
+        if t_left is None:
+            tau = (horizon - started[rows]).clamp(min=0.0)
+        else:
+            tau = t_left[rows].clamp(0.0, horizon)
+        backup_tau[rows] = tau
+        return rows, started, tau, backup_tau, torch.where(backup, started + self.dt, nan)
 
     # ------------------------------------------------------------------ smooth mode
     def barrier_halfspace(self, states: torch.Tensor, tau: torch.Tensor | float
@@ -490,17 +501,9 @@ class SafetyFilter:
         with torch.no_grad():
             value = self.value_function.value(nxt.to(torch.float32), tau_next)
         fallback = ~feasible | ~self.passes(value)
-        started = torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
-        nan = torch.full_like(elapsed, float("nan"))
-        backup_tau = nan.clone()
         applied = proposal.clone()
-        rows = torch.nonzero(fallback).flatten()
+        rows, started, tau, backup_tau, new_elapsed = self._backup_plan(fallback, elapsed, t_left)
         if rows.numel():
-            if avoid:
-                tau = (horizon - started[rows]).clamp(min=0.0)
-            else:
-                tau = t_left[rows].clamp(0.0, horizon)
-            backup_tau[rows] = tau
             # the barrier's gradient is the backup's where the backup's tau is the barrier's (a
             # new avoid plan, tau = T; reach, tau = time left): only running plans need a query
             fresh = started[rows] == 0.0 if avoid else torch.ones_like(rows, dtype=torch.bool)
@@ -511,7 +514,6 @@ class SafetyFilter:
             if (~fresh).any():
                 act[~fresh] = self.safe_action(states[rows[~fresh]], tau[~fresh])
             applied[rows] = act
-        new_elapsed = torch.where(fallback, started + self.dt, nan)
         return applied, FilterInfo(active=moved | fallback, lookahead_value=value,
                                    backup_tau=backup_tau, agent_action=a, applied_action=applied,
                                    plan_elapsed=new_elapsed, fallback=fallback,

@@ -200,9 +200,9 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
         from safety_filter.starts import in_certified_set
 
         classify = None
-        if filtered:
-            def classify(obs, vf=value_function, cert=certificate) -> bool:
-                return bool(in_certified_set(vf, cert, np.asarray(obs)[None])[0])
+        if filtered:  # the wrapper's certified level: the certificate is checked once, above
+            def classify(obs, vf=value_function, level=env.certified_delta) -> bool:
+                return bool(in_certified_set(vf, level, np.asarray(obs)[None])[0])
         recorder = EpisodeCostRecorder(env, classify)
         env = _OverridePenalty(recorder, override_penalty) if override_penalty else recorder
 

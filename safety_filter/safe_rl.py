@@ -50,6 +50,16 @@ class CostEnv(gym.Wrapper):
         return obs, reward, cost, terminated, truncated, info
 
 
+def _six(out: Any, who: Any) -> tuple:
+    """``out`` if it is the 6-tuple ``(obs, reward, cost, terminated, truncated, info)``, else a
+    ``ValueError`` naming the wrapper ``who``."""
+    if not isinstance(out, tuple) or len(out) != 6:
+        got = len(out) if isinstance(out, tuple) else type(out).__name__
+        raise ValueError(f"{type(who).__name__} needs a step that returns (obs, reward, cost, "
+                         f"terminated, truncated, info), got {got} items")
+    return out
+
+
 class CostInfoEnv(gym.Wrapper):
     """A 6-tuple env (``obs, reward, cost, terminated, truncated, info``) as a Gymnasium 5-tuple
     env with the cost in ``info[cost_key]`` (the info dict is copied, not changed in place)."""
@@ -59,12 +69,7 @@ class CostInfoEnv(gym.Wrapper):
         self.cost_key = cost_key
 
     def step(self, action):
-        out = self.env.step(action)
-        if not isinstance(out, tuple) or len(out) != 6:
-            got = len(out) if isinstance(out, tuple) else type(out).__name__
-            raise ValueError(f"CostInfoEnv needs a step that returns (obs, reward, cost, "
-                             f"terminated, truncated, info), got {got} items")
-        obs, reward, cost, terminated, truncated, info = out
+        obs, reward, cost, terminated, truncated, info = _six(self.env.step(action), self)
         return obs, reward, terminated, truncated, dict(info, **{self.cost_key: cost})
 
 
@@ -93,12 +98,7 @@ class VectorCostInfoEnv(gym.vector.VectorWrapper):
         self.cost_key = cost_key
 
     def step(self, actions):
-        out = self.env.step(actions)
-        if not isinstance(out, tuple) or len(out) != 6:
-            got = len(out) if isinstance(out, tuple) else type(out).__name__
-            raise ValueError(f"VectorCostInfoEnv needs a step that returns (obs, reward, cost, "
-                             f"terminated, truncated, info), got {got} items")
-        obs, reward, cost, terminated, truncated, info = out
+        obs, reward, cost, terminated, truncated, info = _six(self.env.step(actions), self)
         info = dict(info)
         info[self.cost_key] = np.asarray(cost)
         info["_" + self.cost_key] = np.ones(self.num_envs, dtype=bool)

@@ -121,21 +121,6 @@ class SafetyFilterWrapper(gym.Wrapper):
             return max(horizon - (self._backup_elapsed or 0.0), 0.0)
         return min(max(float(self.env.unwrapped.time_to_go), 0.0), horizon)
 
-    def _plan_elapsed(self) -> float:
-        """The running plan's elapsed time for the core (NaN: no plan). An avoid plan's ``tau`` is
-        :meth:`_backup_tau` (a hook: a subclass or test may swap in another schedule, e.g. the
-        stationary ``tau = T``); the core gets ``_backup_elapsed`` itself when the hook gives
-        the verified schedule ``max(T - elapsed, 0)``, bit for bit, else ``T - hook``."""
-        if self._backup_elapsed is None:
-            return float("nan")
-        if self.system.mode != "avoid":
-            return self._backup_elapsed
-        horizon = float(self.system.horizon)
-        tau = self._backup_tau()
-        if tau == max(horizon - self._backup_elapsed, 0.0):
-            return self._backup_elapsed
-        return horizon - tau
-
     def safe_action(self, state: np.ndarray | None = None, tau: float | None = None) -> np.ndarray:
         """The optimal safe control ``u*(x, grad V(x, tau))`` at ``state`` (default: the env's), as
         an action in [-1, 1] (float32 ``[m]``); ``tau`` defaults to the current backup plan's
@@ -162,11 +147,11 @@ class SafetyFilterWrapper(gym.Wrapper):
             raise ValueError(f"action must have shape ({m},) like the action space, got shape "
                              f"{np.shape(action)}")
         arr = np.asarray(action)
-        if arr.dtype.kind not in "fiu" or not np.isfinite(arr).all():
-            self.filter.check_actions(arr[None], 1)  # raises the core's error for this input
+        if arr.dtype.kind not in "fiu":
+            self.filter.check_actions(arr[None], 1)  # raises the core's error for this dtype
         with np.errstate(over="ignore"):
             agent = arr.astype(np.float32)
-        if not np.isfinite(agent).all():  # finite float64 beyond float32's range
+        if not np.isfinite(agent).all():  # NaN, inf, or finite float64 beyond float32's range
             self.filter.check_actions(agent[None], 1)
         if self.float_path and self.filter.mode == "switch":
             applied, active, value, tau, extra = self._step_floats(base, agent)
@@ -188,7 +173,8 @@ class SafetyFilterWrapper(gym.Wrapper):
             torch.as_tensor(np.asarray(base.state, dtype=np.float64)[None]),
             torch.as_tensor(agent[None]),
             torch.tensor([float(base.time_to_go)], dtype=torch.float64),
-            torch.tensor([self._plan_elapsed()], dtype=torch.float64))
+            torch.tensor([float("nan") if self._backup_elapsed is None else self._backup_elapsed],
+                         dtype=torch.float64))
         new_elapsed = float(finfo.plan_elapsed[0])
         self._backup_elapsed = None if np.isnan(new_elapsed) else new_elapsed
         tau = float(finfo.backup_tau[0])

@@ -21,11 +21,10 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 
 def _cmd_sign(args: argparse.Namespace) -> int:
-    from safety_filter.certificate import check_record, sign_certificate, write_json_atomic
+    from safety_filter.certificate import sign_certificate, write_json_atomic
 
     record = json.loads(Path(args.certificate).read_text())
-    check_record(record, args.certificate)  # only an intact certificate is signed
-    signed = sign_certificate(record, args.key)
+    signed = sign_certificate(record, args.key, where=args.certificate)
     out = args.out or args.certificate
     write_json_atomic(out, signed)
     print(f"{out}: signed by key {signed['signature']['key_id']}")

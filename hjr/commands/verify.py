@@ -22,7 +22,8 @@ from hjr.loading import add_system_arguments, load_model, system_from_args
 __all__ = ["register"]
 
 
-def _check_args(args: argparse.Namespace) -> None:
+def _check_args(args: argparse.Namespace):
+    """Refuse bad arguments before any work; returns the signing key (or None)."""
     for name in ("epsilon", "beta"):
         v = getattr(args, name)
         if not 0 < v < 1:
@@ -35,10 +36,11 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CLIError(f"--band-epsilon must be in (0, 1), got {args.band_epsilon:g}")
     if args.threads < 0:
         raise CLIError(f"--threads must be >= 0 (0: auto), got {args.threads}")
-    if args.sign:
-        from safety_filter.signing import load_private_key
+    if not args.sign:
+        return None
+    from safety_filter.signing import load_private_key
 
-        load_private_key(args.sign)  # a bad key fails now, not after the verification
+    return load_private_key(args.sign)  # a bad key fails now, not after the verification
 
 
 def _warn_training_state(state: dict | None) -> None:
@@ -55,7 +57,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     from safety_filter.validate import validate
     from safety_filter.verify import verify
 
-    _check_args(args)
+    key = _check_args(args)
     set_threads(args.threads)
     vf = load_model(args.model, args.device, system_from_args(args))
     state = training_state(vf)
@@ -91,7 +93,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         result.extra["validation"] = report.to_dict()
         print(report.summary())
     if args.out:
-        write_certificate(result, args.out, private_key=args.sign)
+        write_certificate(result, args.out, private_key=key)
         print(f"certificate written to {args.out}{' (signed)' if args.sign else ''}")
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
