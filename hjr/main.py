@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "hjr.commands.listing",
     "hjr.commands.train",
     "hjr.commands.verify",
+    "hjr.commands.refine",
     "hjr.commands.audit",
     "hjr.commands.keys",
     "hjr.commands.ground_truth",

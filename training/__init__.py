@@ -9,13 +9,15 @@ Public API::
     vf = training.load_pretrained("dubins3d-avoid")     # shipped: dubins3d-avoid, dubins3d-reach,
                                                         # single-integrator
     vf = import_reference(".../deepreach-verification/dubins3d-avoid-poor")  # published nets
+    res = training.refine(vf, safety_filter.refinement.scenario_evaluator(), "runs/refine")
+                                                        # verification-guided refinement
 
 Command line: ``hjr train SYSTEM --preset cpu --out DIR [--resume] [--FIELD VALUE ...]`` and
 ``hjr import-reference DIR --out OUT``. Modules: :mod:`training.networks` (SIREN),
 :mod:`training.value_function` (encoding, parameterisations, fast gradient),
 :mod:`training.losses`, :mod:`training.sampling`, :mod:`training.config` (config + presets),
 :mod:`training.loop`, :mod:`training.checkpoint`, :mod:`training.io`, :mod:`training.reference`,
-:mod:`training.evaluate`.
+:mod:`training.evaluate`, :mod:`training.refinement`.
 """
 
 from __future__ import annotations
@@ -28,15 +30,18 @@ from training.reference import import_reference
 from training.value_function import InputEncoding, NeuralValueFunction, random_value_function
 
 __all__ = [
-    "InputEncoding", "NeuralValueFunction", "PRESETS", "Siren", "TrainConfig", "TrainResult",
+    "InputEncoding", "NeuralValueFunction", "PRESETS", "RefineConfig", "RefineResult",
+    "RoundEvaluation", "Siren", "TrainConfig", "TrainResult",
     "import_reference", "load_pretrained", "load_value_function", "preset",
-    "random_value_function", "save_value_function", "train",
+    "random_value_function", "refine", "save_value_function", "train",
 ]
 
 _LAZY = {
     "train": "training.loop", "TrainResult": "training.loop",
     "TrainConfig": "training.config", "preset": "training.config", "PRESETS": "training.config",
     "load_pretrained": "training.pretrained",
+    "refine": "training.refinement", "RefineConfig": "training.refinement",
+    "RefineResult": "training.refinement", "RoundEvaluation": "training.refinement",
 }
 
 

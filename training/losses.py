@@ -31,7 +31,7 @@ import torch
 from hj_envs.system import ControlAffineSystem
 from training.ordered import ordered_mean
 
-__all__ = ["boundary_loss", "hjb_residual", "pde_loss", "reduce"]
+__all__ = ["boundary_loss", "hjb_residual", "pde_loss", "reduce", "rollout_bound_loss"]
 
 
 def hjb_residual(
@@ -82,3 +82,26 @@ def boundary_loss(value0: torch.Tensor, target: torch.Tensor, norm: str = "l1") 
     if value0.shape != target.shape:
         raise ValueError(f"boundary_loss: shapes {tuple(value0.shape)} and {tuple(target.shape)}")
     return reduce(value0 - target, norm)
+
+
+def rollout_bound_loss(mode: str, value: torch.Tensor, cost: torch.Tensor,
+                       norm: str = "l1") -> torch.Tensor:
+    """One-sided loss between ``V(x_k, tau_k)`` and a rollout's cost-to-go ``J_k``: ``[B], [B] -> []``.
+
+    ``J_k = min_{j >= k} l(x_j)`` along a trajectory of the value-induced policy from ``x_k`` with
+    time-to-go ``tau_k``. The policy is one admissible control, so a *successful* rollout bounds the
+    true value: avoid ``V*(x_k, tau_k) >= J_k > 0`` (the penalty is ``relu(J - V)``), reach
+    ``V* <= J_k <= 0`` (``relu(V - J)``). A *failed* rollout says the induced policy fails from
+    there; ``V`` is pulled to ``J``'s side (avoid ``relu(V - J)``, reach ``relu(J - V)``), so
+    that the learned value agrees with what verification will find. Systems with a disturbance
+    have no such bound (the rollout's disturbance is not a worst case); do not use it for them.
+    """
+    if value.shape != cost.shape:
+        raise ValueError(f"rollout_bound_loss: shapes {tuple(value.shape)} and {tuple(cost.shape)}")
+    if mode == "avoid":
+        r = torch.where(cost > 0, torch.relu(cost - value), torch.relu(value - cost))
+    elif mode == "reach":
+        r = torch.where(cost <= 0, torch.relu(value - cost), torch.relu(cost - value))
+    else:
+        raise ValueError(f"mode must be 'avoid' or 'reach', got {mode!r}")
+    return reduce(r, norm)

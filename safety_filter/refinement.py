@@ -1,0 +1,169 @@
+"""The verification side of refinement: trajectory costs-to-go and the scenario evaluator.
+
+:func:`training.refinement.refine` improves a value function from what an *evaluator* reports about
+it each round; :func:`scenario_evaluator` builds the one this package uses:
+
+1. :func:`~safety_filter.verify.verify` at a reduced setting (``epsilon``, ``beta``; the final
+   certificate is issued separately, at the requested setting) gives the level ``delta``;
+2. ``volume_samples`` uniform states of the domain give the learned volume
+   ``|{V(x, T) > 0}| / |X|`` and the certified volume ``|{V(x, T) > delta}| / |X|`` (reach: ``<``);
+3. ``probes`` states (half uniform on the domain, half uniform on the learned set) are rolled out
+   under the value-induced policy with :func:`trajectory_costs`, which records every
+   ``record_every``-th state ``x_k`` at ``tau_k = T - k dt`` with its cost-to-go
+   ``J_k = min_{j >= k} l(x_j)``: the rollout supervision rows; the probes whose rollouts fail
+   inside the learned set are the failing states, those with ``V(x, T)`` between ``delta`` and the
+   learned level the band states.
+
+Everything is seeded by ``(seed, round)``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from safety_filter.rollout import RolloutConfig, _policy_step, rollout
+from safety_filter.sampling import (
+    EmptyLevelSetError,
+    _values,
+    derive_seed,
+    level_mask,
+    sample_level_set,
+    set_mask,
+)
+
+__all__ = ["TrajectoryCosts", "scenario_evaluator", "trajectory_costs"]
+
+
+class TrajectoryCosts:
+    """Recorded rollout rows: ``x [R, n]``, ``tau [R]``, ``cost [R]`` (cost-to-go), plus the
+    per-start outcome ``failed [B]`` and total cost ``J0 [B]`` of the ``B`` starts."""
+
+    def __init__(self, x, tau, cost, failed, J0):
+        self.x, self.tau, self.cost, self.failed, self.J0 = x, tau, cost, failed, J0
+
+
+def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
+                     record_every: int = 50, batch_size: int = 16384) -> TrajectoryCosts:
+    """Roll ``x0 [B, n]`` out under ``vf``'s induced policy from ``tau = T`` (as
+    :func:`safety_filter.rollout.rollout` with ``full=True``) and record every
+    ``record_every``-th step.
+
+    Returns :class:`TrajectoryCosts`: rows for steps ``k = 0, e, 2e, ... < K`` of every start
+    (``R = B * ceil(K / e)``), with ``tau_k = T - k dt`` and ``J_k = min_{j >= k} l(x_j)``; the
+    start rows (``k = 0``) come first, in the order of ``x0``. ``failed`` is ``J0 <= 0`` (avoid)
+    or ``J0 > 0`` (reach), exactly the verification's flags.
+    """
+    config = config or RolloutConfig()
+    if record_every < 1:
+        raise ValueError(f"record_every must be >= 1, got {record_every}")
+    system = vf.system
+    system._check(x0, "x0")
+    T = float(system.horizon)
+    K = config.steps(T)
+    rec = list(range(0, K, record_every))
+    rec_set = set(rec)
+    xs, cs, J0s = [], [], []
+    with torch.no_grad():
+        for chunk in x0.split(int(batch_size)):
+            x = chunk
+            ls = [system.target(x)]
+            kept = [x]
+            for k in range(K):
+                x = _policy_step(vf, system, x, T - k * config.dt, config.dt, config.integrator)
+                ls.append(system.target(x))
+                if k + 1 in rec_set:
+                    kept.append(x)
+            L = torch.stack(ls)  # [K + 1, b]
+            togo = torch.flip(torch.cummin(torch.flip(L, [0]), 0).values, [0])  # min_{j >= k}
+            xs.append(torch.stack(kept))  # [len(rec), b, n]
+            cs.append(togo[rec])
+            J0s.append(togo[0])
+    x_all = torch.cat(xs, 1)  # [len(rec), B, n]
+    c_all = torch.cat(cs, 1)
+    J0 = torch.cat(J0s)
+    B = x0.shape[0]
+    tau = torch.tensor([T - k * config.dt for k in rec], dtype=x0.dtype).repeat_interleave(B)
+    failed = J0 <= 0 if system.mode == "avoid" else J0 > 0
+    return TrajectoryCosts(x_all.reshape(-1, x0.shape[1]), tau, c_all.reshape(-1), failed, J0)
+
+
+def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str = "pilot",
+                       probes: int = 20000, record_every: int | None = None,
+                       volume_samples: int = 200_000, validate_samples: int = 0, seed: int = 0,
+                       rollout_config: RolloutConfig | None = None, progress: bool = False,
+                       **verify_kwargs):
+    """An evaluator ``(vf, round) -> training.refinement.RoundEvaluation`` (module docstring).
+
+    Args:
+        epsilon, beta, method: the reduced verification setting of each round.
+        probes: states rolled out for supervision (half on the domain, half on the learned set).
+        record_every: rollout steps between recorded rows (default: 8 rows per trajectory).
+        volume_samples: domain states for the volume estimates.
+        validate_samples: if > 0, fresh states uniform on the certified set rolled out to
+            report its violation rate (``info["validation"]``: states, failures, rate).
+        seed: base seed (round ``r`` verifies with seed ``seed + r`` and samples from
+            ``derive_seed(seed, 7, r)``).
+        rollout_config: integrator and ``dt`` of both the verification and the probes.
+        verify_kwargs: passed to :func:`~safety_filter.verify.verify`.
+    """
+    from safety_filter.verify import verify
+    from training.refinement import RoundEvaluation  # the evaluator's return type
+
+    config = rollout_config or RolloutConfig()
+
+    def evaluate(vf, r: int) -> RoundEvaluation:
+        system = vf.system
+        mode, T = system.mode, float(system.horizon)
+        t0 = time.perf_counter()
+        res = verify(vf, epsilon, beta, seed + r, method=method, rollout_config=config,
+                     dt_check_samples=0, progress=progress, **verify_kwargs)
+        t_verify = time.perf_counter() - t0
+        g = torch.Generator().manual_seed(derive_seed(seed, 7, r))
+        with torch.no_grad():
+            xv = system.sample_domain(volume_samples, g)
+            v = _values(vf, xv, T)
+        learned = float(level_mask(v, 0.0, mode).float().mean())
+        certified = float(level_mask(v, res.delta, mode).float().mean()) if res.certified else 0.0
+        half = probes // 2
+        parts = [system.sample_domain(probes - half, g)]
+        try:
+            parts.append(sample_level_set(vf, half, 0.0, g, torch.float32, "cpu")[0])
+        except EmptyLevelSetError:
+            pass
+        x0 = torch.cat(parts)
+        K = config.steps(T)
+        every = record_every or max(1, math.ceil(K / 8))
+        tc = trajectory_costs(vf, x0, config, every)
+        with torch.no_grad():
+            v0 = _values(vf, x0, T)
+        inside = level_mask(v0, 0.0, mode)
+        level = res.delta if res.certified else (math.inf if mode == "reach" else -math.inf)
+        # the learned set's part outside the certified set: V between delta and 0 (either order)
+        width = abs(level) if math.isfinite(level) else None
+        band = set_mask(v0, 0.0, mode, width) if width is not None else inside
+        info = {"verify_status": res.status, "verify_iterations": res.iterations,
+                "verify_state_steps": int(sum(h.get("state_steps", 0) for h in res.history)),
+                "verify_s": t_verify, "probes": int(x0.shape[0]),
+                "probe_failures": int(tc.failed.sum()),
+                "probe_failures_in_learned_set": int((tc.failed & inside).sum()),
+                "probe_failures_in_certified_set": int(
+                    (tc.failed & level_mask(v0, res.delta, mode)).sum()) if res.certified else None,
+                "probe_states_in_learned_set": int(inside.sum())}
+        if validate_samples and res.certified:
+            try:
+                xs = sample_level_set(vf, validate_samples, res.delta, g, torch.float32, "cpu")[0]
+                fails = int(rollout(vf, xs, config).failed.sum())
+                info["validation"] = {"states": validate_samples, "failures": fails,
+                                      "rate": fails / validate_samples}
+            except EmptyLevelSetError:
+                info["validation"] = None
+        return RoundEvaluation(
+            delta=float(res.delta), certified=bool(res.certified), learned_volume=learned,
+            certified_volume=certified, failing_states=x0[tc.failed & inside],
+            band_states=x0[band], supervision_x=tc.x, supervision_tau=tc.tau,
+            supervision_cost=tc.cost, info=info)
+
+    return evaluate

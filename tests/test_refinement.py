@@ -1,0 +1,137 @@
+"""Verification-guided refinement (training.refinement + safety_filter.refinement).
+
+The 2-D single integrator's avoid value is known in closed form (``V = ||x|| - R``: moving straight
+away is optimal, so the true safe set is everything outside the disk, ``1 - pi R^2 / 4`` of the
+domain). A random network with a large output scale induces a policy that walks into the disk from
+much of the domain, so its certified set starts small; refinement must grow it to the closed form.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hj_envs.systems.single_integrator import SingleIntegrator
+from safety_filter.refinement import scenario_evaluator, trajectory_costs
+from safety_filter.rollout import RolloutConfig, rollout
+from training import random_value_function
+from training.losses import rollout_bound_loss
+from training.refinement import RefineConfig, RoundEvaluation, refine
+
+ROLL = RolloutConfig(dt=0.02)
+
+
+def _setup():
+    system = SingleIntegrator(dim=2, mode="avoid")
+    vf = random_value_function(system, width=32, depth=2, seed=0, omega_0=10.0, output_scale=3.0)
+    evaluate = scenario_evaluator(epsilon=0.02, beta=1e-3, probes=1500, volume_samples=40000,
+                                  rollout_config=ROLL, shard_size=1024)
+    config = RefineConfig(rounds=3, steps_per_round=120, points=800, focus_points=200,
+                          band_points=200, supervision_points=400, lr=1e-3, patience=3,
+                          threads=1, progress=False)
+    return system, vf, evaluate, config
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    _, vf, evaluate, config = _setup()
+    return refine(vf, evaluate, tmp_path_factory.mktemp("refine") / "run", config)
+
+
+def test_refinement_grows_the_certified_set_to_the_closed_form(uninterrupted):
+    res = uninterrupted
+    vols = [h["certified_volume"] for h in res.history]
+    closed_form = 1 - math.pi * 0.25 ** 2 / 4
+    assert vols[0] < 0.5, vols  # the random network's policy fails from much of the domain
+    assert res.best_certified_volume == max(vols)
+    assert abs(res.best_certified_volume - closed_form) < 0.01, (vols, closed_form)
+    # the certified set of the best model lies (up to eps) outside the true unsafe disk
+    system = res.value_function.system
+    x = system.sample_domain(50000, torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        v = res.value_function.value(x, torch.full((x.shape[0],), 1.0))
+    delta = res.history[res.best_round]["delta"]
+    certified = v > delta
+    unsafe = x.norm(dim=-1) <= 0.25
+    assert (certified & unsafe).sum() / certified.sum() <= 0.02
+
+
+def test_refinement_keeps_the_best_model_never_a_worse_one(uninterrupted):
+    res = uninterrupted
+    best = res.history[res.best_round]
+    assert all(h["certified_volume"] <= best["certified_volume"] for h in res.history)
+    from training.io import load_value_function
+
+    saved = load_value_function(res.model_path)
+    assert saved.fingerprint() == res.value_function.fingerprint()
+    assert saved.metadata["refine"]["round"] == res.best_round
+
+
+def test_refinement_resumes_to_the_same_result(tmp_path, uninterrupted):
+    _, vf, evaluate, config = _setup()
+    first = refine(vf, evaluate, tmp_path / "run", config, max_rounds=1)
+    assert first.stopped.startswith("paused")
+    with pytest.raises(ValueError, match="already holds a refinement run"):
+        refine(vf, evaluate, tmp_path / "run", config)
+    _, vf2, _, _ = _setup()  # a fresh process would start from the input model again
+    second = refine(vf2, evaluate, tmp_path / "run", config, resume=True)
+    assert second.value_function.fingerprint() == uninterrupted.value_function.fingerprint()
+    strip = [{k: v for k, v in h.items() if not k.endswith("_s")} for h in second.history]
+    want = [{k: v for k, v in h.items() if not k.endswith("_s")} for h in uninterrupted.history]
+    assert strip == want
+    with pytest.raises(ValueError, match="different refinement config"):
+        refine(vf2, evaluate, tmp_path / "run", RefineConfig(lr=1.0), resume=True)
+
+
+def test_rollout_bound_loss_is_one_sided():
+    v = torch.tensor([1.0, -1.0, 0.5, -0.5])
+    # avoid: success (J > 0) needs V >= J; failure (J <= 0) needs V <= J
+    j = torch.tensor([2.0, -2.0, 0.25, -0.75])
+    r = rollout_bound_loss("avoid", v, j)  # penalties 1, 1, 0, 0.25
+    assert r.item() == pytest.approx((1 + 1 + 0 + 0.25) / 4)
+    # reach: success (J <= 0) needs V <= J; failure (J > 0) needs V >= J
+    r = rollout_bound_loss("reach", v, j)  # penalties 1, 1, 0, 0.25
+    assert r.item() == pytest.approx((1 + 1 + 0.25 + 0) / 4)
+    with pytest.raises(ValueError, match="mode"):
+        rollout_bound_loss("other", v, j)
+    with pytest.raises(ValueError, match="shapes"):
+        rollout_bound_loss("avoid", v, j[:2])
+
+
+def test_trajectory_costs_agree_with_rollout():
+    system = SingleIntegrator(dim=2, mode="avoid")
+    vf = random_value_function(system, width=32, depth=2, seed=0, omega_0=10.0, output_scale=3.0)
+    x0 = system.sample_domain(300, torch.Generator().manual_seed(2))
+    tc = trajectory_costs(vf, x0, ROLL, record_every=10, batch_size=128)
+    ref = rollout(vf, x0, ROLL, full=True)
+    assert torch.equal(tc.failed, ref.failed)
+    assert torch.allclose(tc.J0, ref.cost)
+    K = ROLL.steps(1.0)
+    rows = math.ceil(K / 10)
+    assert tc.x.shape == (rows * 300, 2) and tc.cost.shape == (rows * 300,)
+    assert torch.equal(tc.x[:300], x0) and torch.allclose(tc.cost[:300], ref.cost)
+    # cost-to-go from later states is a min over fewer steps: never below the start's
+    later = tc.cost.reshape(rows, 300)
+    assert (later >= later[0] - 1e-6).all()
+    assert torch.allclose(tc.tau.reshape(rows, 300)[:, 0],
+                          torch.tensor([1.0 - k * 0.02 for k in range(0, K, 10)]))
+
+
+def test_refine_rejects_bad_evaluations_and_configs(tmp_path):
+    system = SingleIntegrator(dim=2, mode="avoid")
+    vf = random_value_function(system, width=16, depth=1, seed=0)
+
+    def bad(vf, r):
+        z = torch.zeros(0, 3)
+        return RoundEvaluation(0.0, True, 0.5, 0.5, z, z, z, torch.zeros(0), torch.zeros(0))
+
+    with pytest.raises(ValueError, match="failing_states must have shape"):
+        refine(vf, bad, tmp_path / "a", RefineConfig(progress=False, threads=1))
+    with pytest.raises(ValueError, match="steps_per_round"):
+        RefineConfig(steps_per_round=-1)
+    with pytest.raises(ValueError, match="lr"):
+        RefineConfig(lr=float("nan"))
+    with pytest.raises(TypeError, match="NeuralValueFunction"):
+        refine(object(), bad, tmp_path / "b")
