@@ -1,9 +1,22 @@
-"""``hjr demo``: a greedy agent with and without the safety filter, on a shipped verified model.
+"""``hjr demo``: an agent with and without the safety filter, on a shipped verified model.
 
-The agent steers each car straight at its goal (pure pursuit), so on ``Dubins3DAvoid-v0`` it
-drives into the obstacle and on ``MultiVehicleCollision-v0`` the cars meet in the centre. The
-same agent behind :class:`~safety_filter.wrapper.SafetyFilterWrapper` is run on the same seeds;
-the command prints collisions, successes and interventions and saves a picture of the paths.
+Avoid models (dubins3d-avoid, multi-vehicle-collision): the agent steers each car straight at its
+goal (pure pursuit), so on ``Dubins3DAvoid-v0`` it drives into the obstacle and on
+``MultiVehicleCollision-v0`` the cars meet in the centre. The same agent behind
+:class:`~safety_filter.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
+collisions, successes and interventions and saves a picture of the paths.
+
+Reach models (rocket-landing, dubins3d-reach): the agent ignores the goal: ``--agent random``
+(default) draws uniform actions in [-1, 1]^m, i.e. uniform torques in [-250, 250] for the rocket,
+seeded per episode; ``--agent zero`` does nothing (zero torque: the rocket falls freely). Behind
+the filter, whenever the one-step look-ahead leaves the certified reach set {V < delta} the
+value function's optimal reach control takes over. The table counts landings (goal reached in
+time) and misses (deadline missed, or off the domain), and splits the misses by where the episode
+started: inside the certified reach set (the filter's plan promises to reach the goal from there,
+so a filtered miss from such a start is the filter's fault; with it, a one-sided 95%
+Clopper-Pearson upper bound on that miss rate) or outside it (no filter can promise anything
+there). ``--starts certified`` draws the starts uniformly from the certified set instead of the
+task's start box.
 """
 
 from __future__ import annotations
@@ -12,7 +25,9 @@ import argparse
 
 from hjr.errors import CLIError
 
-DEMO_MODELS = ("dubins3d-avoid", "multi-vehicle-collision")
+AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision")
+REACH_MODELS = ("rocket-landing", "dubins3d-reach")
+DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -25,30 +40,57 @@ def _check_args(args: argparse.Namespace) -> None:
                        f"{args.certify_episodes:g}")
     if not 0 < args.beta < 1:
         raise CLIError(f"--beta must be in (0, 1), got {args.beta:g}")
+    if args.model not in REACH_MODELS:
+        for opt in ("agent", "starts"):
+            if getattr(args, opt) is not None:
+                raise CLIError(f"--{opt} applies to the reach models ({', '.join(REACH_MODELS)}), "
+                               f"not {args.model}")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     _check_args(args)
-    import gymnasium as gym
     import torch
 
     from hj_envs.envs import ENV_PRESETS
-    from safety_filter.demo import plot_demo, pursuit_policy, run_episodes
     from safety_filter.pretrained import load_verified
-    from safety_filter.wrapper import SafetyFilterWrapper
 
     # single-state value queries: a thread pool only adds contention (it stalls on a busy core)
     torch.set_num_threads(1)
     vf, certificate = load_verified(args.model)
     env_id = ENV_PRESETS[args.model][2]
+    if args.model in REACH_MODELS:
+        return _demo_reach(args, vf, certificate, env_id)
+    return _demo_avoid(args, vf, certificate, env_id)
+
+
+def _band(args: argparse.Namespace, certificate, vf):
+    if not args.band:
+        return False
+    from safety_filter.band import shipped_band
+
+    return (shipped_band(args.model, certificate, vf) or {}).get("band") or False
+
+
+def _certify(args: argparse.Namespace, safe_env, policy) -> None:
+    from safety_filter.episodes import certify_episodes
+
+    cert = certify_episodes(safe_env, policy, args.certify_episodes, args.beta,
+                            seed=args.seed + 1_000_000)
+    print(f"episode certificate (filtered agent, fresh seeds): {cert.guarantee} "
+          f"{'Certified' if cert.certified else 'NOT certified'} at epsilon = "
+          f"{args.certify_episodes:g}.")
+
+
+def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
+    import gymnasium as gym
+
+    from safety_filter.demo import plot_demo, pursuit_policy, run_episodes
+    from safety_filter.wrapper import SafetyFilterWrapper
+
     raw_env = gym.make(env_id)
     policy = pursuit_policy(raw_env)
     raw = run_episodes(raw_env, policy, args.episodes, args.seed)
-    band = False
-    if args.band:
-        from safety_filter.band import shipped_band
-
-        band = (shipped_band(args.model, certificate, vf) or {}).get("band") or False
+    band = _band(args, certificate, vf)
     safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
                                    band=band)
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
@@ -69,22 +111,99 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                   args.out)
         print(f"paths saved to {args.out}")
     if args.certify_episodes:
-        from safety_filter.episodes import certify_episodes
+        _certify(args, safe_env, policy)
+    return 0
 
-        cert = certify_episodes(safe_env, policy, args.certify_episodes, args.beta,
-                                seed=args.seed + 1_000_000)
-        print(f"episode certificate (filtered agent, fresh seeds): {cert.guarantee} "
-              f"{'Certified' if cert.certified else 'NOT certified'} at epsilon = "
-              f"{args.certify_episodes:g}.")
+
+def _demo_reach(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
+    import time
+
+    import gymnasium as gym
+    import numpy as np
+
+    from safety_filter.demo import REACH_AGENTS, plot_reach_demo, run_reach_episodes
+    from safety_filter.scenario import clopper_pearson_upper
+    from safety_filter.starts import in_certified_set, sample_certified_starts
+    from safety_filter.wrapper import SafetyFilterWrapper
+
+    band = _band(args, certificate, vf)
+    safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
+                                   band=band)
+    level = float(safe_env.delta)  # the level the filter switches at (band-specific with a band)
+
+    def classify(state: np.ndarray) -> bool:
+        return bool(in_certified_set(vf, level, np.asarray(state)[None])[0])
+
+    starts_kind = args.starts or "task"
+    starts = (sample_certified_starts(vf, level, args.episodes, args.seed)
+              if starts_kind == "certified" else None)
+    agent_name = args.agent or "random"
+    raw_env = gym.make(env_id)
+    agent = REACH_AGENTS[agent_name](raw_env.action_space, args.seed)
+    t0 = time.perf_counter()
+    raw = run_reach_episodes(raw_env, agent, args.episodes, args.seed, classify=classify,
+                             starts=starts)
+    t1 = time.perf_counter()
+    filtered = run_reach_episodes(safe_env, agent, args.episodes, args.seed, classify=classify,
+                                  starts=starts)
+    t2 = time.perf_counter()
+    what = ("uniform actions in [-1, 1]^m, seeded per episode" if agent_name == "random"
+            else "action 0 on every step")
+    where = ("uniform on the certified reach set" if starts_kind == "certified"
+             else "the task's start distribution")
+    print(f"{env_id}: {agent_name} agent ({what}), {args.episodes} episodes, seeds "
+          f"{args.seed}.., starts from {where}")
+    print(f"certified level delta = {certificate['delta']:+.4f}  "
+          f"({certificate.get('guarantee', '')})")
+    if band and level != float(certificate["delta"]):
+        print(f"band certificate: the filter switches at {level:+.4f} (band-specific level; "
+              f"--no-band for the certified level); starts are classified at that level")
+    n_cert = sum(filtered.certified)
+    print(f"starts in the certified reach set {{V(x, T) < {level:+.4f}}}: {n_cert}/{args.episodes}")
+    print(f"{'':18s}{'landed':>8s}{'missed':>8s}{'deadline':>10s}{'off domain':>12s}"
+          f"{'missed from starts:':>21s}{'interventions':>15s}")
+    print(f"{'':18s}{'':8s}{'':8s}{'':10s}{'':12s}{'certified':>11s}{'other':>10s}")
+    for name, rec in ((agent_name, raw), (f"{agent_name} + filter", filtered)):
+        s = rec.summary()
+        print(f"{name:18s}{s['landed']:8d}{s['missed']:8d}{s['missed_deadline']:10d}"
+              f"{s['left_domain']:12d}{s['missed_from_certified']:11d}"
+              f"{s['missed_from_other']:10d}{s['intervention_rate']:15.2f}")
+    fs = filtered.summary()
+    if n_cert:
+        ub = clopper_pearson_upper(fs["missed_from_certified"], n_cert, 0.05)
+        print(f"filtered misses from certified starts: {fs['missed_from_certified']}/{n_cert}; "
+              f"95% upper bound on that miss rate (one-sided Clopper-Pearson): {ub:.3g}")
+        off = sum(m and c for m, c in zip(filtered.left_domain, filtered.certified))
+        if off:
+            print(f"  {off} of them left the domain: the certificate's rollouts do not stop at "
+                  f"the domain's boundary, the env ends the episode there (a miss)")
+    else:
+        print("filtered misses from certified starts: no start in the certified set, so no "
+              "bound on that miss rate (--starts certified draws starts from it)")
+    print(f"time: {t1 - t0:.1f} s unfiltered, {t2 - t1:.1f} s filtered "
+          f"({args.episodes} episodes each)")
+    if args.out:
+        plot_reach_demo(raw_env.unwrapped.system, raw, filtered, args.out,
+                        labels=(f"{agent_name} agent", f"{agent_name} agent + safety filter"))
+        print(f"paths saved to {args.out}")
+    if args.certify_episodes:
+        _certify(args, safe_env, REACH_AGENTS[agent_name](raw_env.action_space,
+                                                         args.seed + 1_000_000))
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="greedy agent with and without the safety filter "
+    p = sub.add_parser("demo", help="an agent with and without the safety filter "
                                     "(shipped verified model)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="dubins3d-avoid", choices=DEMO_MODELS,
                    help="shipped verified model (and its env); default dubins3d-avoid")
+    p.add_argument("--agent", default=None, choices=("random", "zero"),
+                   help="reach models: the agent behind the filter, random (uniform actions in "
+                        "[-1, 1]^m, seeded; default) or zero (do nothing)")
+    p.add_argument("--starts", default=None, choices=("task", "certified"),
+                   help="reach models: starts from the task's start distribution (default) or "
+                        "uniform on the certified reach set")
     p.add_argument("--episodes", type=int, default=20, help="episodes per agent (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
