@@ -1,49 +1,118 @@
-"""PPO on the native batched Dubins3D avoid env, with and without the batched safety filter.
+"""SB3 PPO and SAC on the native batched avoid envs, with and without the batched safety filter.
 
-    python benchmarks/rl_filter.py [--timesteps 50000] [--n-envs 16] [--seeds 0] [--margin 0.02]
-        [--eval-episodes 256] [--threads 1] [--out benchmarks/results/rl_filter.json]
+    python benchmarks/rl_filter.py [--algos ppo sac] [--envs dubins3d-avoid multi-vehicle-collision]
+        [--seeds 0 1 2] [--ppo-timesteps 250000] [--sac-timesteps 100000] [--sac-train-freq 1]
+        [--sac-gradient-steps 1] [--n-envs 16] [--margin 0.02] [--eval-episodes 256]
+        [--threads 1] [--resume] [--out benchmarks/results/rl_filter.json]
+        [--figures docs/figures]
 
-For each seed it trains SB3's PPO (``MlpPolicy``, SB3's defaults but ``n_steps = 2048 // n_envs``
-steps per row and update) through :class:`safety_filter.sb3.NativeVecEnv` twice, bare and behind
-the shipped verified ``dubins3d-avoid`` filter (same seed: the same policy initialisation and the
-same start states row by row). It records, over the training episodes: episodes, failed episodes
-(``cost > 0`` on some step), the filter's intervention rate (filtered steps / steps), the mean
-return of the last 100 episodes, and the figures :class:`~safety_filter.sb3.SafetyStatsCallback`
-logged. Then each final policy (deterministic) runs ``--eval-episodes`` first episodes from seed
-``10_000 + seed`` bare and behind the filter: failures, successes and mean return.
+``--envs`` names shipped verified models (:func:`safety_filter.pretrained.load_verified`) whose
+preset is also an env: ``dubins3d-avoid`` (``hj_envs/Dubins3DAvoid-v0``, 3-D) and
+``multi-vehicle-collision`` (``hj_envs/MultiVehicleCollision-v0``, 9-D). For each env, algorithm
+and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.sb3.NativeVecEnv`
+(``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.rl.train_agent`
+twice, bare and behind the shipped filter (same seed: the same initialisation and the same start
+states row by row). PPO: SB3's defaults but ``n_steps = 2048 // n_envs``. SAC: SB3's defaults but
+``train_freq`` / ``gradient_steps`` from the flags (counted in vector steps, i.e. one update of
+``gradient_steps`` batches per ``train_freq * n_envs`` env steps); filtered SAC stores the action
+the env executed (``replay_action="applied"``, :class:`~safety_filter.sb3.AppliedActionReplayBuffer`).
+
+Per run it records, over the training episodes: episodes, failed episodes (``cost > 0`` on some
+step), the filter's intervention rate (filtered steps / steps), the mean return of the last 100
+episodes, the figures :class:`~safety_filter.sb3.SafetyStatsCallback` logged, and a learning curve
+(at ``--curve-points`` evenly spaced timesteps: mean return of the last 100 finished episodes,
+cumulative episodes and cumulative failed episodes, from a callback that stamps each finished
+episode with the learner's ``num_timesteps``). Then the final deterministic policy runs
+``--eval-episodes`` first episodes from seed ``10_000 + seed`` bare and behind the filter:
+failures, successes, mean return, intervention rate. Filtered runs also count the episodes
+(training and evaluation) that started inside the certified set and the failures from them: the
+filter promises safety only from there.
+
+The JSON is rewritten after every run (``"complete": false`` until the last), so a stopped
+benchmark keeps what finished; ``--resume`` skips the runs already in ``--out``. At the end (and
+from whatever runs exist) it writes a markdown table (printed, and in the JSON as ``"table"``) and
+one PNG per env and algorithm, ``<figures>/rl_filter_<env>_<algo>.png``: the return of the last
+100 episodes and the cumulative failed training episodes against timesteps, mean over seeds with
+min-max shading, bare vs filtered.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from stable_baselines3.common.callbacks import BaseCallback
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
+from hj_envs.envs.presets import ENV_PRESETS  # noqa: E402
 from safety_filter import VectorSafetyFilterWrapper  # noqa: E402
 from safety_filter.certificate import write_json_atomic  # noqa: E402
 from safety_filter.pretrained import load_verified  # noqa: E402
 from safety_filter.rl import train_agent  # noqa: E402
+from safety_filter.starts import in_certified_set  # noqa: E402
 
-ENV_ID = "hj_envs/Dubins3DAvoid-v0"
+ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision")
 
 
-def evaluate(model, vf, cert, margin: float, n: int, seed: int, filtered: bool) -> dict:
+class EpisodeStamps(BaseCallback):
+    """Per finished episode (SB3's ``infos[i]["episode"]``): the learner's ``num_timesteps`` at
+    its end, its return, whether it failed (``cost > 0``) and its filtered steps."""
+
+    def __init__(self):
+        super().__init__()
+        self.t: list[int] = []
+        self.ret: list[float] = []
+        self.failed: list[bool] = []
+        self.interventions: list[int] = []
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            ep = info.get("episode")
+            if ep is not None:
+                self.t.append(int(self.num_timesteps))
+                self.ret.append(float(ep["r"]))
+                self.failed.append(float(ep.get("cost", 0.0)) > 0)
+                self.interventions.append(int(ep.get("interventions", 0)))
+        return True
+
+
+def learning_curve(stamps: EpisodeStamps, timesteps: int, points: int) -> dict:
+    """At ``points`` evenly spaced timesteps: mean return of the last 100 episodes finished by
+    then (NaN before the first), cumulative episodes and cumulative failed episodes."""
+    grid = np.linspace(timesteps / points, timesteps, points).round().astype(int)
+    t = np.asarray(stamps.t, dtype=np.int64)
+    ret = np.asarray(stamps.ret)
+    cum_fail = np.cumsum(np.asarray(stamps.failed, dtype=np.int64))
+    out = {"timesteps": grid.tolist(), "return_last100": [], "episodes": [], "failures": []}
+    for g in grid:
+        k = int(np.searchsorted(t, g, side="right"))  # episodes finished by timestep g
+        out["episodes"].append(k)
+        out["failures"].append(int(cum_fail[k - 1]) if k else 0)
+        out["return_last100"].append(float(ret[max(k - 100, 0):k].mean()) if k else float("nan"))
+    return out
+
+
+def evaluate(env_id: str, model, vf, cert, margin: float, n: int, seed: int,
+             filtered: bool) -> dict:
     """Run ``n`` first episodes of the deterministic policy on the native vector env (row ``i``
-    from seed ``seed + i``), bare or behind the filter: failures, successes, mean return."""
-    venv = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point")
+    from seed ``seed + i``), bare or behind the filter: failures, successes, mean return,
+    intervention rate, and how many starts (and failures from them) lie in the certified set."""
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
     if filtered:
         venv = VectorSafetyFilterWrapper(venv, vf, cert, margin=margin)
     obs, _ = venv.reset(seed=seed)
+    certified = np.asarray(in_certified_set(vf, cert, np.asarray(obs)), dtype=bool)
     alive = np.ones(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     succeeded = np.zeros(n, dtype=bool)
@@ -59,67 +128,201 @@ def evaluate(model, vf, cert, margin: float, n: int, seed: int, filtered: bool) 
             active += int((alive & info["filter_active"]).sum())
         steps += int(alive.sum())
         alive &= ~(np.asarray(term) | np.asarray(trunc))
+    venv.close()
     return {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
-            "mean_return": float(returns.mean()), "intervention_rate": active / max(steps, 1)}
+            "mean_return": float(returns.mean()), "intervention_rate": active / max(steps, 1),
+            "certified_starts": int(certified.sum()),
+            "failures_from_certified_starts": int((failed & certified).sum())}
+
+
+def run_one(env_name: str, algo: str, seed: int, filtered: bool, vf, cert, args) -> dict:
+    env_id = ENV_PRESETS[env_name][2]
+    timesteps = args.ppo_timesteps if algo == "ppo" else args.sac_timesteps
+    algo_kwargs: dict = {}
+    extra: dict = {}
+    if algo == "sac":
+        algo_kwargs.update(train_freq=args.sac_train_freq, gradient_steps=args.sac_gradient_steps)
+        if filtered:
+            extra["replay_action"] = "applied"
+    stamps = EpisodeStamps()
+    rep = train_agent(env_id, algo.upper(), timesteps, seed,
+                      vf if filtered else None, cert if filtered else None, args.margin,
+                      progress_bar=False, n_envs=args.n_envs, algo_kwargs=algo_kwargs,
+                      callback=stamps, **extra)
+    eps = rep.episodes
+    tail = eps[-100:]
+    t0 = time.perf_counter()
+    row = {
+        "env": env_name, "env_id": env_id, "algo": algo, "seed": seed, "filtered": filtered,
+        "timesteps": timesteps, "algo_kwargs": algo_kwargs, "wall_s": round(rep.wall_s, 1),
+        "training": {
+            "episodes": len(eps),
+            "failed_episodes": int(sum(e["cost"] > 0 for e in eps)),
+            "intervention_rate": sum(e["interventions"] for e in eps)
+            / max(sum(e["length"] for e in eps), 1),
+            "return_last100": float(np.mean([e["return"] for e in tail])) if tail else None,
+            "success_last100": float(np.mean([e["success"] for e in tail])) if tail else None,
+            "failure_rate_last100": float(np.mean([e["cost"] > 0 for e in tail])) if tail
+            else None,
+            "logged": rep.safety,
+            **{k: v for k, v in rep.summary(last=100).items() if "certified_starts" in k
+               or "other_starts" in k},
+        },
+        "curve": learning_curve(stamps, timesteps, args.curve_points),
+        "eval_bare": evaluate(env_id, rep.model, vf, cert, args.margin, args.eval_episodes,
+                              10_000 + seed, False),
+        "eval_filtered": evaluate(env_id, rep.model, vf, cert, args.margin, args.eval_episodes,
+                                  10_000 + seed, True),
+    }
+    row["eval_wall_s"] = round(time.perf_counter() - t0, 1)
+    if len(stamps.t) != len(eps):  # the callback saw every episode the env recorded
+        row["warning"] = f"callback saw {len(stamps.t)} episodes, env recorded {len(eps)}"
+    return row
+
+
+def _pair(rows: dict, key, fmt: str) -> str:
+    vals = [key(rows[f]) if f in rows else None for f in (False, True)]
+    return " / ".join("-" if v is None else format(v, fmt) for v in vals)
+
+
+def table(runs: list[dict]) -> str:
+    """Markdown: one line per env, algorithm and seed, ``bare / filtered`` training pairs."""
+    lines = [
+        "| env | algo | seed | steps | train episodes | failed train episodes | return last 100 "
+        "| intervention rate (filtered) | eval failures, bare-trained policy: bare / filtered "
+        "| eval failures, filter-trained policy: bare / filtered | eval return bare-trained / "
+        "filter-trained (bare env) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["env"], r["algo"], r["seed"]), {})[r["filtered"]] = r
+    for (env, algo, seed), rows in groups.items():
+        steps = next(iter(rows.values()))["timesteps"]
+        n = next(iter(rows.values()))["eval_bare"]["episodes"]
+        inter = rows[True]["training"]["intervention_rate"] if True in rows else None
+
+        def ev(f, rows=rows):
+            if f not in rows:
+                return "-"
+            return f"{rows[f]['eval_bare']['failures']} / {rows[f]['eval_filtered']['failures']}"
+
+        lines.append(
+            f"| {env} | {algo.upper()} | {seed} | {steps} "
+            f"| {_pair(rows, lambda r: r['training']['episodes'], 'd')} "
+            f"| {_pair(rows, lambda r: r['training']['failed_episodes'], 'd')} "
+            f"| {_pair(rows, lambda r: r['training']['return_last100'], '.1f')} "
+            f"| {'-' if inter is None else format(inter, '.3f')} "
+            f"| {ev(False)} (of {n}) | {ev(True)} (of {n}) "
+            f"| {_pair(rows, lambda r: r['eval_bare']['mean_return'], '.1f')} |")
+    return "\n".join(lines)
+
+
+def plot(runs: list[dict], figdir: Path) -> list[str]:
+    """One PNG per env and algorithm (module docstring); returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figdir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for env, algo in dict.fromkeys((r["env"], r["algo"]) for r in runs):
+        fig, (ax_r, ax_f) = plt.subplots(1, 2, figsize=(11, 4))
+        for filtered, color, label in ((False, "tab:red", "bare"), (True, "tab:blue", "filtered")):
+            sel = [r for r in runs if (r["env"], r["algo"], r["filtered"]) == (env, algo, filtered)]
+            if not sel:
+                continue
+            t = np.asarray(sel[0]["curve"]["timesteps"])
+            for ax, key in ((ax_r, "return_last100"), (ax_f, "failures")):
+                y = np.array([r["curve"][key] for r in sel], dtype=float)
+                with warnings.catch_warnings():  # all-NaN columns before the first episode
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean, lo, hi = np.nanmean(y, 0), np.nanmin(y, 0), np.nanmax(y, 0)
+                ax.plot(t, mean, color=color, label=f"{label} ({len(sel)} seeds)")
+                ax.fill_between(t, lo, hi, color=color, alpha=0.2, linewidth=0)
+        ax_r.set(xlabel="timesteps", ylabel="return (mean of last 100 episodes)",
+                 title=f"{env}, {algo.upper()}: training return")
+        ax_f.set(xlabel="timesteps", ylabel="failed training episodes (cumulative)",
+                 title=f"{env}, {algo.upper()}: failures while training")
+        for ax in (ax_r, ax_f):
+            ax.grid(alpha=0.3)
+            ax.legend()
+        fig.text(0.5, 0.005, "mean over seeds, shading: min to max", ha="center", fontsize=8)
+        fig.tight_layout(rect=(0, 0.03, 1, 1))
+        path = figdir / f"rl_filter_{env}_{algo}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(str(path))
+    return written
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--timesteps", type=int, default=50_000, help="PPO steps per run")
+    p.add_argument("--algos", nargs="+", choices=("ppo", "sac"), default=["ppo", "sac"])
+    p.add_argument("--envs", nargs="+", choices=ENV_NAMES, default=list(ENV_NAMES))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (one pair each)")
+    p.add_argument("--ppo-timesteps", type=int, default=250_000, help="PPO env steps per run")
+    p.add_argument("--sac-timesteps", type=int, default=100_000, help="SAC env steps per run")
+    p.add_argument("--sac-train-freq", type=int, default=1, help="SAC: vector steps per update")
+    p.add_argument("--sac-gradient-steps", type=int, default=1, help="SAC: batches per update")
     p.add_argument("--n-envs", type=int, default=16, help="batched rows")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds (one pair each)")
     p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
     p.add_argument("--eval-episodes", type=int, default=256, help="evaluation episodes")
+    p.add_argument("--curve-points", type=int, default=50, help="learning-curve points per run")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--resume", action="store_true", help="skip the runs already in --out")
     p.add_argument("--out", default=str(ROOT / "benchmarks/results/rl_filter.json"))
+    p.add_argument("--figures", default=str(ROOT / "docs/figures"), help="PNG directory")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    vf, cert = load_verified("dubins3d-avoid")
-    runs = []
-    t_all = time.perf_counter()
-    for seed in args.seeds:
-        for filtered in (False, True):
-            rep = train_agent(ENV_ID, "PPO", args.timesteps, seed,
-                              vf if filtered else None, cert if filtered else None, args.margin,
-                              progress_bar=False, n_envs=args.n_envs)
-            eps = rep.episodes
-            tail = eps[-100:]
-            row = {
-                "seed": seed, "filtered": filtered, "wall_s": round(rep.wall_s, 1),
-                "training": {
-                    "episodes": len(eps),
-                    "failed_episodes": int(sum(e["cost"] > 0 for e in eps)),
-                    "intervention_rate": sum(e["interventions"] for e in eps)
-                    / max(sum(e["length"] for e in eps), 1),
-                    "return_last100": float(np.mean([e["return"] for e in tail])),
-                    "success_last100": float(np.mean([e["success"] for e in tail])),
-                    "failure_rate_last100": float(np.mean([e["cost"] > 0 for e in tail])),
-                    "logged": rep.safety,
-                },
-                "eval_bare": evaluate(rep.model, vf, cert, args.margin, args.eval_episodes,
-                                      10_000 + seed, False),
-                "eval_filtered": evaluate(rep.model, vf, cert, args.margin, args.eval_episodes,
-                                          10_000 + seed, True),
-            }
-            tr = row["training"]
-            print(f"seed {seed} {'filtered' if filtered else 'bare':8s}: {tr['episodes']} "
-                  f"episodes, {tr['failed_episodes']} failed, interventions "
-                  f"{tr['intervention_rate']:.3f}, return(last100) {tr['return_last100']:.1f}, "
-                  f"eval bare/filtered failures {row['eval_bare']['failures']}/"
-                  f"{row['eval_filtered']['failures']} of {args.eval_episodes}, "
-                  f"{rep.wall_s:.0f}s", flush=True)
-            runs.append(row)
-    results = {
-        "env": ENV_ID, "algo": "PPO (SB3 defaults, n_steps = 2048 // n_envs)",
-        "timesteps": args.timesteps, "n_envs": args.n_envs, "margin": args.margin,
-        "seeds": args.seeds, "eval_episodes": args.eval_episodes, "threads": args.threads,
-        "total_wall_s": round(time.perf_counter() - t_all, 1),
+    runs: list[dict] = []
+    if args.resume and Path(args.out).is_file():
+        runs = json.loads(Path(args.out).read_text()).get("runs", [])
+    done = {(r["env"], r["algo"], r["seed"], r["filtered"]) for r in runs}
+    config = {
+        "algos": {"ppo": "SB3 PPO defaults, n_steps = 2048 // n_envs",
+                  "sac": f"SB3 SAC defaults, train_freq={args.sac_train_freq}, gradient_steps="
+                         f"{args.sac_gradient_steps} (vector steps); filtered: applied-action "
+                         "replay buffer"},
+        "ppo_timesteps": args.ppo_timesteps, "sac_timesteps": args.sac_timesteps,
+        "n_envs": args.n_envs, "margin": args.margin, "seeds": args.seeds,
+        "envs": {e: ENV_PRESETS[e][2] for e in args.envs}, "eval_episodes": args.eval_episodes,
+        "threads": args.threads,
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "torch": torch.__version__, "python": platform.python_version()},
-        "runs": runs,
     }
-    write_json_atomic(args.out, results)
-    print(f"wrote {args.out}")
+    t_all = time.perf_counter()
+
+    def save(complete: bool) -> None:
+        write_json_atomic(args.out, {**config, "complete": complete,
+                                     "wall_s_this_invocation": round(time.perf_counter() - t_all, 1),
+                                     "table": table(runs) if runs else "", "runs": runs})
+
+    for env_name in args.envs:
+        vf, cert = load_verified(env_name)
+        for algo in args.algos:
+            for seed in args.seeds:
+                for filtered in (False, True):
+                    if (env_name, algo, seed, filtered) in done:
+                        continue
+                    row = run_one(env_name, algo, seed, filtered, vf, cert, args)
+                    tr = row["training"]
+                    print(f"{env_name} {algo} seed {seed} {'filtered' if filtered else 'bare':8s}: "
+                          f"{tr['episodes']} episodes, {tr['failed_episodes']} failed, "
+                          f"interventions {tr['intervention_rate']:.3f}, return(last100) "
+                          f"{tr['return_last100']:.1f}, eval bare/filtered failures "
+                          f"{row['eval_bare']['failures']}/{row['eval_filtered']['failures']} of "
+                          f"{args.eval_episodes}, train {row['wall_s']:.0f}s eval "
+                          f"{row['eval_wall_s']:.0f}s", flush=True)
+                    runs.append(row)
+                    save(False)
+    save(True)
+    md = table(runs)
+    print(md)
+    for path in plot(runs, Path(args.figures)):
+        print(f"wrote {path}")
+    print(f"wrote {args.out} ({time.perf_counter() - t_all:.0f}s)")
 
 
 if __name__ == "__main__":

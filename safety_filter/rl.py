@@ -147,7 +147,8 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
                 value_function=None, certificate=None, margin: float = 0.02,
                 device: str = "cpu", tensorboard_log: str | None = None,
                 progress_bar: bool | None = None, n_envs: int = 1, replay_action: str = "agent",
-                override_penalty: float = 0.0, **filter_kwargs: Any) -> SafeRLReport:
+                override_penalty: float = 0.0, algo_kwargs: dict | None = None,
+                callback: Any = None, **filter_kwargs: Any) -> SafeRLReport:
     """Train an SB3 agent on ``env_id``; with ``value_function`` and ``certificate`` behind the
     safety filter. Returns the trained model and every episode's return, cost and interventions
     during training.
@@ -163,6 +164,9 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
     proposal (``"agent"``, SB3's default) or the action the env executed (``"applied"``,
     :class:`~safety_filter.sb3.AppliedActionReplayBuffer`). ``override_penalty >= 0``: the learner's
     reward loses ``override_penalty`` on each filtered step (episode returns stay the env's).
+    ``algo_kwargs``: further keyword arguments of the SB3 algorithm (``train_freq``,
+    ``gradient_steps``, ``n_steps``, ...; they override the defaults above). ``callback``: an SB3
+    callback (or a list of them) run beside the safety callback.
     ``tensorboard_log``: SB3's TensorBoard directory (needs ``tensorboard``). A
     ``KeyboardInterrupt`` (SIGINT, or SIGTERM where the caller maps it so) raises
     :class:`AgentInterrupted` carrying the partial report."""
@@ -224,9 +228,11 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
         kwargs.update(replay_buffer_class=AppliedActionReplayBuffer)
     if algo == "PPO" and n_envs > 1:  # SB3's rollout of 2048 steps, spread over the rows
         kwargs.update(n_steps=max(2048 // n_envs, 8))
+    kwargs.update(algo_kwargs or {})
     model = getattr(sb3, algo)("MlpPolicy", env, seed=seed, device=device, verbose=0,
                                tensorboard_log=tensorboard_log, **kwargs)
     stats = SafetyStatsCallback()
+    extra = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
     t0 = time.perf_counter()
     bar = _has_rich() if progress_bar is None else progress_bar
 
@@ -239,7 +245,8 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
                             interrupted=interrupted, n_envs=n_envs, safety=safety)
 
     try:
-        model.learn(total_timesteps=int(timesteps), progress_bar=bar, callback=stats)
+        model.learn(total_timesteps=int(timesteps), progress_bar=bar,
+                    callback=[stats, *extra] if extra else stats)
     except KeyboardInterrupt:
         raise AgentInterrupted(report(True)) from None
     return report(False)

@@ -328,14 +328,16 @@ def test_hjr_rl_sac_applied_action_and_bad_flags(tmp_path, capsys):
         assert msg in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name, env_id", [("dubins3d-avoid", AVOID),
-                                          ("dubins3d-reach", "hj_envs/Dubins3DReach-v0")])
-def test_single_wrapper_float_path_equals_its_core_path(name, env_id):
+@pytest.mark.parametrize("name, env_id, margin", [
+    ("dubins3d-avoid", AVOID, 0.01), ("dubins3d-reach", "hj_envs/Dubins3DReach-v0", 0.01),
+    ("dubins3d-avoid", AVOID, 0.3)])  # long plans: some run their horizon and restart
+def test_single_wrapper_float_path_equals_its_core_path(name, env_id, margin):
     """The single wrapper's float look-ahead (``float_path=True``) and the core on one row
     (``float_path=False``) make the same decisions, values, backup taus and actions, bit for bit,
-    over episodes with resets (the shell's fast path is not another rule)."""
+    over episodes with resets, plan restarts included (the shell's fast path is not another
+    rule)."""
     vf, cert = load_verified(name)
-    fast, slow = (SafetyFilterWrapper(_Record(gym.make(env_id)), vf, cert, margin=0.01,
+    fast, slow = (SafetyFilterWrapper(_Record(gym.make(env_id)), vf, cert, margin=margin,
                                       float_path=f) for f in (True, False))
     rng = np.random.default_rng(4)
     fast.reset(seed=2), slow.reset(seed=2)
@@ -353,6 +355,9 @@ def test_single_wrapper_float_path_equals_its_core_path(name, env_id):
         if tf or uf:
             fast.reset(), slow.reset()
     assert active > 10
+    assert (fast.restarts, fast.expired_steps) == (slow.restarts, slow.expired_steps)
+    if margin == 0.3:
+        assert fast.restarts > 0
 
 
 def test_single_wrapper_passes_core_options_through(avoid_model):
@@ -388,3 +393,28 @@ def test_sac_single_env_path_stores_the_applied_action(avoid_model):
     stored, active = rb.actions[:rb.pos], np.stack(rec.active)
     assert np.array_equal(stored, np.stack(rec.applied)) and active.sum() > 0
     assert not np.isclose(stored[active], np.stack(rec.agent)[active]).any()
+
+
+def test_train_agent_takes_algo_kwargs_and_extra_callbacks(avoid_model):
+    """``algo_kwargs`` reach the SB3 algorithm; ``callback`` runs beside the safety callback."""
+    from safety_filter.rl import train_agent
+
+    vf, cert = avoid_model
+
+    class _Count(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.calls = 0
+
+        def _on_step(self) -> bool:
+            self.calls += 1
+            return True
+
+    cb = _Count()
+    rep = train_agent(AVOID, "SAC", 16 * 20, 0, vf, cert, 0.02, progress_bar=False, n_envs=16,
+                      replay_action="applied", callback=[cb],
+                      algo_kwargs={"train_freq": 2, "gradient_steps": 3, "buffer_size": 1000,
+                                   "learning_starts": 32, "batch_size": 32})
+    assert (rep.model.train_freq.frequency, rep.model.gradient_steps) == (2, 3)
+    assert cb.calls == 20 and rep.safety["intervention_rate"] >= 0
+    assert isinstance(rep.model.replay_buffer, AppliedActionReplayBuffer)
