@@ -62,7 +62,7 @@ def verify_arguments(cert: dict) -> dict:
     kw: dict[str, Any] = dict(
         epsilon=cert["epsilon"], beta=cert["beta"], seed=cert["seed"],
         robust_k=cert["robust_k"], max_iterations=cert["max_iterations"],
-        rollout_config=RolloutConfig(**cert["rollout"]), shard_size=cert["shard_size"],
+        rollout_config=RolloutConfig.from_record(cert["rollout"]), shard_size=cert["shard_size"],
         dt_check_samples=(cert["dt_check"] or {}).get("states", 0),
         dtype=getattr(torch, str(extra.get("dtype", "float32"))),
         device=extra.get("device", "cpu"))

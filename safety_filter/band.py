@@ -156,7 +156,7 @@ def certify_band(vf, result, width: float, *, epsilon: float | None = None,
     M = int(max_iterations)
     if M < 1:
         raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
-    config = rollout_config or RolloutConfig(**rec["rollout"])
+    config = rollout_config or RolloutConfig.from_record(rec["rollout"])
     n = exact_sample_count(eps, b, k, M)
     run_seed = derive_seed(int(rec["seed"]) if seed is None else int(seed), 4_000_000)
     run_exec, _ = resolve_executor(executor)

@@ -24,7 +24,7 @@ import time
 
 import torch
 
-from safety_filter.rollout import RolloutConfig, _policy_step, rollout
+from safety_filter.rollout import RolloutConfig, _policy_step, exits_domain, rollout
 from safety_filter.sampling import (
     EmptyLevelSetError,
     _values,
@@ -53,7 +53,10 @@ def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
 
     Returns :class:`TrajectoryCosts`: rows for steps ``k = 0, e, 2e, ... < K`` of every start
     (``R = B * ceil(K / e)``), with ``tau_k = T - k dt`` and ``J_k = min_{j >= k} l(x_j)``; the
-    start rows (``k = 0``) come first, in the order of ``x0``. ``failed`` is ``J0 <= 0`` (avoid)
+    start rows (``k = 0``) come first, in the order of ``x0``. With ``config.domain_exit ==
+    "reach-fails"`` a reach trajectory's ``l`` is ``+inf`` once it has left the domain outside the
+    target (as in :func:`~safety_filter.rollout.rollout`), and rows recorded after that (cost
+    ``+inf``) are dropped. ``failed`` is ``J0 <= 0`` (avoid)
     or ``J0 > 0`` (reach), exactly the verification's flags.
     """
     config = config or RolloutConfig()
@@ -66,14 +69,20 @@ def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
     rec = list(range(0, K, record_every))
     rec_set = set(rec)
     xs, cs, J0s = [], [], []
+    exits = config.domain_exit == "reach-fails" and system.mode == "reach"
     with torch.no_grad():
         for chunk in x0.split(int(batch_size)):
             x = chunk
             ls = [system.target(x)]
             kept = [x]
+            dead = torch.zeros(x.shape[0], dtype=torch.bool)
             for k in range(K):
                 x = _policy_step(vf, system, x, T - k * config.dt, config.dt, config.integrator)
-                ls.append(system.target(x))
+                lk = system.target(x)
+                if exits:  # left the domain outside the target: l = +inf from there on
+                    dead = dead | (exits_domain(system, x) & (lk > 0))
+                    lk = torch.where(dead, torch.full_like(lk, math.inf), lk)
+                ls.append(lk)
                 if k + 1 in rec_set:
                     kept.append(x)
             L = torch.stack(ls)  # [K + 1, b]
@@ -87,7 +96,9 @@ def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
     B = x0.shape[0]
     tau = torch.tensor([T - k * config.dt for k in rec], dtype=x0.dtype).repeat_interleave(B)
     failed = J0 <= 0 if system.mode == "avoid" else J0 > 0
-    return TrajectoryCosts(x_all.reshape(-1, x0.shape[1]), tau, c_all.reshape(-1), failed, J0)
+    x_all, c_all = x_all.reshape(-1, x0.shape[1]), c_all.reshape(-1)
+    ok = torch.isfinite(c_all)  # rows after a reach trajectory left the domain carry no cost
+    return TrajectoryCosts(x_all[ok], tau[ok], c_all[ok], failed, J0)
 
 
 def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str = "pilot",

@@ -88,7 +88,9 @@ class VerificationResult:
                         "enters the unsafe target within the horizon")
         else:
             rec, bad = (f"{{x in domain : V(x, T={T:g}) < {_fmt(self.delta)}}}",
-                        "fails to reach the goal within the horizon")
+                        "fails to reach the goal within the horizon"
+                        + (" without leaving the domain"
+                           if self.rollout.get("domain_exit") == "reach-fails" else ""))
         rollout_s = (f"{self.rollout['integrator']} integration, dt={self.rollout['dt']:g}")
         if self.certified:
             kk = ("no failure" if self.robust_k == 0 else

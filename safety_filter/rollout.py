@@ -11,15 +11,25 @@ step ``x_0, ..., x_K``. The trajectory's cost is ``J(x_0) = min_k l(x_k)``. A ro
 * avoid: ``J <= 0`` (the unsafe target was entered);
 * reach: ``J > 0`` (the goal was never reached).
 
+Leaving the domain (``RolloutConfig.domain_exit``). The envs end a reach episode that leaves the
+domain (its non-periodic box) as a failure, so with ``"reach-fails"`` (the default) a reach
+trajectory that leaves the domain before entering the target fails there: ``l`` counts as
+``+inf`` from the step it is first outside (a step that is in the target counts as reached, as in
+the env). Without it the rocket, whose landing zone ``|px| < 20, py < 20`` has no floor while the
+domain ends at ``py = 10``, "lands" below the floor. ``"ignore"`` integrates outside the domain
+(what certificates issued before this setting existed did; :meth:`RolloutConfig.from_record`
+reads a missing field as ``"ignore"``). Avoid trajectories are never stopped at the domain's edge.
+
 Two sound shortcuts make the failure flags cheap (``full=False``): a trajectory is finished as soon
 as its outcome is decided. With ``(b_lo, b_up) = system.target_bounds(x_k, T - k dt, dt)``, bounds
 on ``min l`` over the remaining steps of *every* admissible trajectory (the rate bound ``l - c t``
 by default; Dubins-type systems add heading-aware bounds and the rocket ballistic ones,
 :mod:`hj_envs.bounds`), the target is surely entered when ``l(x_k) <= 0`` or ``b_up < 0`` and
 surely missed when ``b_lo > 0``. Avoid: the first is a failure, the second a success; reach: the
-other way round. Because the bounds hold for any inputs, the shortcut never changes a flag (checked
-against ``full=True`` in the tests). Finished trajectories leave the batch at once, so later steps
-evaluate the value network on fewer states.
+other way round (with ``"reach-fails"`` only ``l(x_k) <= 0`` counts as reached: a trajectory bound
+to enter the target may still leave the domain first). Because the bounds hold for any inputs,
+the shortcut never changes a flag (checked against ``full=True`` in the tests). Finished
+trajectories leave the batch at once, so later steps evaluate the value network on fewer states.
 ``full=True`` runs every trajectory to the end and returns the exact ``J`` (for histograms and the
 refined correction's training data). Nothing per-step is stored.
 """
@@ -33,7 +43,11 @@ import torch
 
 from hj_envs.integrators import INTEGRATORS, step_tensor
 
-__all__ = ["RolloutConfig", "RolloutResult", "check_dt", "rollout"]
+__all__ = ["DOMAIN_EXIT", "RolloutConfig", "RolloutResult", "check_dt", "exits_domain",
+           "rollout"]
+
+#: what a trajectory leaving the domain means (RolloutConfig.domain_exit)
+DOMAIN_EXIT = ("reach-fails", "ignore")
 
 #: slack of the early-exit tests, relative to ``1 + |l|``, for float32 rounding of the bounds
 _BOUND_SLACK = 1e-5
@@ -48,12 +62,15 @@ class RolloutConfig:
         integrator: ``"euler"`` or ``"rk4"`` (:data:`hj_envs.integrators.INTEGRATORS`).
         batch_size: states per chunk (bounds memory; chunks run one after the other).
         shortcuts: finish trajectories whose outcome is decided (see the module docstring).
+        domain_exit: ``"reach-fails"`` (a reach trajectory that leaves the domain before the
+            target fails, as in the envs) or ``"ignore"`` (module docstring).
     """
 
     dt: float = 0.0025
     integrator: str = "euler"
     batch_size: int = 65536
     shortcuts: bool = True
+    domain_exit: str = "reach-fails"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
@@ -63,6 +80,16 @@ class RolloutConfig:
                              f"known: {sorted(INTEGRATORS)}")
         if int(self.batch_size) < 1:
             raise ValueError(f"RolloutConfig: batch_size must be >= 1, got {self.batch_size}")
+        if self.domain_exit not in DOMAIN_EXIT:
+            raise ValueError(f"RolloutConfig: domain_exit must be one of {DOMAIN_EXIT}, got "
+                             f"{self.domain_exit!r}")
+
+    @classmethod
+    def from_record(cls, record: dict) -> RolloutConfig:
+        """The config a certificate's ``rollout`` record describes; records written before
+        ``domain_exit`` existed integrated outside the domain, so a missing field is
+        ``"ignore"``."""
+        return cls(**{"domain_exit": "ignore", **record})
 
     def steps(self, horizon: float) -> int:
         """``K = T / dt``; raises ``ValueError`` if ``dt`` does not divide the horizon."""
@@ -92,6 +119,16 @@ class RolloutResult:
     steps: int
 
 
+def exits_domain(system, x: torch.Tensor) -> torch.Tensor:
+    """``[B, n] -> [B]`` bool: outside the domain box in some non-periodic dimension (the envs'
+    ``Task.in_domain``, negated)."""
+    dims = [i for i in range(system.state_dim) if i not in system.periodic_dims]
+    lo = torch.tensor([system.domain_low[i] for i in dims], dtype=x.dtype, device=x.device)
+    hi = torch.tensor([system.domain_high[i] for i in dims], dtype=x.dtype, device=x.device)
+    xs = x[:, dims]
+    return ((xs < lo) | (xs > hi)).any(-1)
+
+
 def _policy_step(vf, system, x: torch.Tensor, tau: float, dt: float, method: str) -> torch.Tensor:
     _, grad = vf.value_and_gradient(x, tau)
     if not torch.isfinite(grad).all():
@@ -113,12 +150,17 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
     failed = torch.zeros(B, dtype=torch.bool, device=x0.device)
     x = x0
     idx = torch.arange(B, device=x0.device)
+    exits = config.domain_exit == "reach-fails" and not avoid
+    dead = torch.zeros(B, dtype=torch.bool, device=x0.device) if exits and not shortcuts else None
     l = system.target(x)
     cost = None if shortcuts else l.clone()  # running minimum of l (no shortcuts)
     state_steps = 0
     for k in range(K + 1):
         time_left = horizon - k * dt
         if not shortcuts:
+            if dead is not None and k > 0:  # left the domain outside the target: l = +inf on
+                dead = dead | (exits_domain(system, x) & (l > 0))
+                l = torch.where(dead, torch.full_like(l, math.inf), l)
             if k > 0:
                 cost = torch.minimum(cost, l)
         else:
@@ -126,12 +168,14 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
             hit = l <= 0
             if lower is not None or upper is not None:
                 slack = _BOUND_SLACK * (1.0 + l.abs())
-            if upper is not None:  # l must reach 0 on every trajectory from here
+            if upper is not None and not exits:  # l must reach 0 on every trajectory from here
                 hit = hit | (upper < -slack)
             if lower is not None:  # l can no longer reach 0
                 hopeless = lower > slack
             else:
                 hopeless = torch.zeros_like(hit)
+            if exits:  # left the domain before the target: failed
+                hopeless = hopeless | (exits_domain(system, x) & ~hit)
             if avoid:
                 failed[idx[hit]] = True
             else:

@@ -83,7 +83,7 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
         if not delta.certified:
             raise ValueError("validate: the verification result is not certified (no level)")
         if rollout_config is None:
-            rollout_config = RolloutConfig(**delta.rollout)
+            rollout_config = RolloutConfig.from_record(delta.rollout)
         delta = delta.delta
     delta = float(delta)
     if math.isnan(delta):
@@ -182,7 +182,7 @@ def validate_refined(vf, refined, n_samples: int = 1_000_000, seed: int = 0, *,
         raise ValueError(f"validate_refined: n_samples must be an integer >= 1, got {n_samples!r}")
     if not any(r.certified for r in refined.bins):
         raise ValueError("validate_refined: no bin converged; the refined recovered set is empty")
-    config = rollout_config or RolloutConfig(**refined.uniform.rollout)
+    config = rollout_config or RolloutConfig.from_record(refined.uniform.rollout)
     system = vf.system
     region = refined.bin_region()
     nb = len(refined.bins)

@@ -9,20 +9,38 @@ from hj_envs.value import AnalyticValueFunction, ShiftedValueFunction
 from safety_filter.rollout import RolloutConfig, check_dt, rollout
 
 
-def _brute_cost(vf, x0, dt, method):
-    """Stored-trajectory reference: per-step autograd gradient, all states to the end."""
+def _brute_cost(vf, x0, dt, method, exits=False):
+    """Stored-trajectory reference: per-step autograd gradient, all states to the end. With
+    ``exits`` (reach, ``domain_exit="reach-fails"``), a trajectory's cost is the minimum of ``l``
+    over the steps before the first one that is outside the domain's non-periodic box and outside
+    the target (found by a plain Python scan of the stored states)."""
     system = vf.system
     K = round(system.horizon / dt)
     x = x0.clone()
-    ls = [system.target(x)]
+    xs, ls = [x], [system.target(x)]
     for k in range(K):
         xg = x.clone().requires_grad_(True)
         v = vf.value(xg, system.horizon - k * dt)
         (g,) = torch.autograd.grad(v.sum(), xg)
         u = system.optimal_control(x, g)
         x = step_tensor(system, x, u, dt, method)
+        xs.append(x)
         ls.append(system.target(x))
-    return torch.stack(ls).min(0).values
+    L = torch.stack(ls)
+    if not exits:
+        return L.min(0).values
+    out = []
+    for b in range(x0.shape[0]):
+        best = float("inf")
+        for k in range(K + 1):
+            s = xs[k][b].tolist()
+            outside = any(not (system.domain_low[i] <= s[i] <= system.domain_high[i])
+                          for i in range(len(s)) if i not in system.periodic_dims)
+            if outside and float(L[k, b]) > 0:
+                break
+            best = min(best, float(L[k, b]))
+        out.append(best)
+    return torch.tensor(out)
 
 
 @pytest.mark.parametrize("mode", ["avoid", "reach"])
@@ -34,16 +52,44 @@ def test_full_cost_matches_stored_trajectory_reference(mode, method):
         system, lambda x, tau: x[:, :2].norm(dim=-1) - 0.25 + 0.1 * tau * torch.sin(x[:, 2]),
         name="test_smooth")
     x0 = system.sample_domain(300, torch.Generator().manual_seed(0))
-    cfg = RolloutConfig(dt=0.05, integrator=method)
-    res = rollout(vf, x0, cfg, full=True)
-    ref = _brute_cost(vf, x0, 0.05, method)
-    torch.testing.assert_close(res.cost, ref, atol=1e-5, rtol=0)
-    expect = ref <= 0 if mode == "avoid" else ref > 0
-    assert torch.equal(res.failed, expect)
-    # shortcuts give exactly the same verdicts with fewer evaluations
-    fast = rollout(vf, x0, cfg)
-    assert torch.equal(fast.failed, res.failed)
-    assert fast.state_steps < res.state_steps == 300 * 20
+    for domain_exit in ("ignore", "reach-fails"):
+        cfg = RolloutConfig(dt=0.05, integrator=method, domain_exit=domain_exit)
+        res = rollout(vf, x0, cfg, full=True)
+        ref = _brute_cost(vf, x0, 0.05, method, exits=domain_exit == "reach-fails" and
+                          mode == "reach")
+        torch.testing.assert_close(res.cost, ref, atol=1e-5, rtol=0)
+        expect = ref <= 0 if mode == "avoid" else ref > 0
+        assert torch.equal(res.failed, expect)
+        # shortcuts give exactly the same verdicts with fewer evaluations
+        fast = rollout(vf, x0, cfg)
+        assert torch.equal(fast.failed, res.failed)
+        assert fast.state_steps < res.state_steps == 300 * 20
+
+
+def test_a_reach_rollout_that_leaves_the_domain_first_fails():
+    """The rocket's zone ``|px| < 20, py < 20`` has no floor while the domain ends at py = 10: a
+    rocket falling through the floor beside the zone and drifting under it "lands" only when
+    domain exits are ignored; the env (and the default) count it as failed."""
+    system = make_system("rocket-landing")
+    vf = AnalyticValueFunction(system, lambda x, tau: system.target(x), name="target_only")
+    # py = 12 falling at 150/s, px = 30 moving left at 100/s: below py = 10 long before |px| < 20
+    x0 = torch.tensor([[30.0, 12.0, 0.0, -100.0, -150.0, 0.0]])
+    ignore = rollout(vf, x0, RolloutConfig(domain_exit="ignore"), full=True)
+    assert not bool(ignore.failed[0]) and float(ignore.cost[0]) <= 0
+    for full in (True, False):
+        res = rollout(vf, x0, RolloutConfig(), full=full)
+        assert bool(res.failed[0])
+    from safety_filter.refinement import trajectory_costs
+
+    tc = trajectory_costs(vf, x0, RolloutConfig(), record_every=50)
+    assert bool(tc.failed[0]) and 0 < float(tc.J0[0]) < float("inf")
+    assert torch.isfinite(tc.cost).all() and tc.cost.shape[0] < 8  # rows past the exit dropped
+    legacy = RolloutConfig.from_record({"dt": 0.0025, "integrator": "euler",
+                                        "batch_size": 65536, "shortcuts": True})
+    assert legacy.domain_exit == "ignore"
+    assert RolloutConfig.from_record(RolloutConfig().to_dict()).domain_exit == "reach-fails"
+    with pytest.raises(ValueError, match="domain_exit"):
+        RolloutConfig(domain_exit="clip")
 
 
 @pytest.mark.parametrize("mode", ["avoid", "reach"])

@@ -27,7 +27,8 @@ Each round has two halves:
 The loop keeps the model with the largest certified volume (``best/model.json``), never a worse
 one, and stops when the certified volume has not grown for ``patience`` rounds or after
 ``rounds`` training rounds. Every round is resumable: the checkpoint after each training half
-(``refine_state.json``, ``current/``, ``pool.safetensors``) holds everything the next round
+(``refine_state.json``, ``current/``, ``pool.safetensors``; ``rounds/`` keeps every evaluated
+model) holds everything the next round
 needs; each round's sampling is seeded from ``(seed, round)`` and each round starts a fresh Adam,
 so a resumed run repeats an uninterrupted one exactly (evaluations are seeded by the round index).
 
@@ -79,6 +80,7 @@ class RefineConfig:
         patience: rounds without growth of the certified volume before the loop stops.
         min_gain: growth smaller than this (absolute volume fraction) counts as none.
         loss_norm: ``"l1"`` or ``"l2"`` for both losses.
+        keep_rounds: save every evaluated model in ``rounds/round-<r>/`` (for figures per round).
     """
 
     rounds: int = 8
@@ -95,6 +97,7 @@ class RefineConfig:
     patience: int = 2
     min_gain: float = 0.0
     loss_norm: str = "l1"
+    keep_rounds: bool = True
     seed: int = 0
     threads: int = 0
     progress: bool = True
@@ -124,7 +127,7 @@ class RefineConfig:
         return asdict(self)
 
     #: fields that do not change the numbers (may differ on resume)
-    NON_SEMANTIC = ("threads", "progress", "rounds", "patience")
+    NON_SEMANTIC = ("threads", "progress", "rounds", "patience", "keep_rounds")
 
 
 @dataclass
@@ -373,6 +376,9 @@ def refine(
             ev = evaluate(vf, r)
             _check_evaluation(ev, system.state_dim)
             report = {"round": r, **ev.summary(), "evaluate_s": time.perf_counter() - t0}
+            if config.keep_rounds:
+                save_value_function(vf, out / "rounds" / f"round-{r:03d}",
+                                    metadata={"refine": {"round": r, **ev.summary()}})
             if history and history[-1]["round"] == r:  # evaluated before a pause: replace
                 history[-1] = {**history[-1], **report}
             else:

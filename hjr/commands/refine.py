@@ -72,7 +72,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     from safety_filter.refinement import scenario_evaluator
     from safety_filter.rollout import RolloutConfig
 
-    rollout = RolloutConfig(dt=args.dt, integrator=args.integrator)
+    rollout = RolloutConfig(dt=args.dt, integrator=args.integrator, domain_exit=args.domain_exit)
     evaluate = scenario_evaluator(epsilon=args.round_epsilon, beta=args.round_beta,
                                   probes=args.probes, seed=args.seed, rollout_config=rollout)
     try:
@@ -160,6 +160,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="validate the final certificate on N fresh samples")
     p.add_argument("--dt", type=float, default=0.0025, help="rollout step (0.0025)")
     p.add_argument("--integrator", default="euler", choices=("euler", "rk4"))
+    p.add_argument("--domain-exit", default="reach-fails", choices=("reach-fails", "ignore"),
+                   help="what a reach rollout leaving the domain means (see hjr verify)")
     p.add_argument("--seed", type=int, default=0, help="run seed")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: auto)")
     p.add_argument("--sign", default=None, metavar="KEY.pem",

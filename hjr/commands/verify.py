@@ -62,7 +62,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     vf = load_model(args.model, args.device, system_from_args(args))
     state = training_state(vf)
     _warn_training_state(state)
-    config = RolloutConfig(dt=args.dt, integrator=args.integrator, batch_size=args.batch_size)
+    config = RolloutConfig(dt=args.dt, integrator=args.integrator, batch_size=args.batch_size,
+                           domain_exit=args.domain_exit)
     executor = "ray" if args.ray else "local"
     if args.refined:
         return _refined(args, vf, config, executor)
@@ -174,6 +175,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--integrator", default="euler", choices=("euler", "rk4"),
                    help="rollout integrator (default euler)")
     p.add_argument("--batch-size", type=int, default=65536, help="rollout chunk size")
+    p.add_argument("--domain-exit", default="reach-fails", choices=("reach-fails", "ignore"),
+                   help="reach-fails (default): a reach rollout that leaves the domain before the "
+                        "target fails, as in the envs; ignore: integrate outside the domain")
     p.add_argument("--shard-size", type=int, default=8192, help="states per shard")
     p.add_argument("--dt-check-samples", type=int, default=2000,
                    help="states re-run at dt/2 (0: skip)")

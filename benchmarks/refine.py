@@ -1,0 +1,165 @@
+"""Verification-guided refinement, per round: wall time, learned and certified volume, validation.
+
+For each system it refines a starting model with :func:`training.refine` and the scenario
+evaluator (:func:`safety_filter.refinement.scenario_evaluator`: per round a pilot-method
+verification at ``epsilon = 1e-3, beta = 1e-6``, probe rollouts, and a validation of the round's
+certified set on ``--validate`` fresh states), then verifies the best model at the paper's setting
+(``epsilon = 1e-3, beta = 1e-16``). Starting models: the shipped ``dubins3d-avoid``,
+``multi-vehicle-collision`` and ``rocket-landing``, and the paper's published poor Dubins3D avoid
+network (``poor``, from ``../shared/reference/``). Run directories live in ``--runs`` (default
+``runs/bench-refine/<system>``) and are resumed, so the benchmark can be run in pieces
+(``--max-rounds``). Results: ``benchmarks/results/refine.json`` (merged per system) and
+``docs/figures/refine-certified-vs-wall.png``.
+
+    python benchmarks/refine.py --systems rocket-landing --max-rounds 4     # a piece
+    python benchmarks/refine.py --systems rocket-landing                     # finish it
+    python benchmarks/refine.py --plot-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hj_envs.cpu import set_threads  # noqa: E402
+from safety_filter.certificate import write_json_atomic  # noqa: E402
+from safety_filter.refinement import scenario_evaluator  # noqa: E402
+from safety_filter.verify import verify  # noqa: E402
+from training.refinement import RefineConfig, refine  # noqa: E402
+
+REFERENCE = (ROOT / ".." / "shared" / "reference" / "deepreach-verification").resolve()
+RESULTS = ROOT / "benchmarks" / "results" / "refine.json"
+FIGURE = ROOT / "docs" / "figures" / "refine-certified-vs-wall.png"
+
+#: per system: the refinement config and the evaluator's probes
+SETTINGS = {
+    "rocket-landing": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5, patience=3),
+                           probes=10000),
+    "multi-vehicle-collision": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5,
+                                                patience=3),
+                                    probes=10000),
+    "dubins3d-avoid": dict(config=dict(rounds=6, steps_per_round=300, patience=2), probes=10000),
+    "poor": dict(config=dict(rounds=8, steps_per_round=200, points=2000, focus_points=500,
+                             band_points=500, supervision_points=1000, patience=3),
+                 probes=6000),
+}
+
+
+def load_start(name: str):
+    if name == "poor":
+        from training import import_reference
+
+        path = REFERENCE / "dubins3d-avoid-poor"
+        if not path.exists():
+            raise SystemExit(f"the published poor network is not at {path}")
+        return import_reference(path)
+    from training import load_pretrained
+
+    return load_pretrained(name)
+
+
+def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, threads: int) -> dict:
+    s = SETTINGS[name]
+    config = RefineConfig(**s["config"], threads=threads, progress=False)
+    evaluate = scenario_evaluator(epsilon=1e-3, beta=1e-6, probes=s["probes"],
+                                  validate_samples=validate)
+    out = runs / name
+    t0 = time.perf_counter()
+    res = refine(load_start(name), evaluate, out, config, resume=True, max_rounds=max_rounds)
+    wall = 0.0
+    rounds = []
+    for h in res.history:
+        wall += h.get("evaluate_s", 0.0)
+        rounds.append({"round": h["round"], "wall_s_at_evaluation": wall,
+                       "learned_volume": h["learned_volume"],
+                       "certified_volume": h["certified_volume"], "delta": h["delta"],
+                       "validation": h.get("validation"),
+                       "probe_failures_in_learned_set": h.get("probe_failures_in_learned_set"),
+                       "train_losses": h.get("train_losses"), "train_s": h.get("train_s")})
+        wall += h.get("train_s", 0.0) or 0.0
+    record = {"system": name, "settings": {"refine": config.to_dict(), "probes": s["probes"],
+                                           "round_epsilon": 1e-3, "round_beta": 1e-6,
+                                           "validate": validate},
+              "rounds": rounds, "best_round": res.best_round,
+              "best_certified_volume": res.best_certified_volume, "stopped": res.stopped,
+              "session_wall_s": time.perf_counter() - t0}
+    if not res.stopped.startswith("paused"):
+        t1 = time.perf_counter()
+        final = verify(res.value_function, 1e-3, 1e-16, 0, progress=False)
+        x = res.value_function.system.sample_domain(200_000, torch.Generator().manual_seed(11))
+        with torch.no_grad():
+            v = res.value_function.value(x, torch.full((x.shape[0],), res.value_function.system.horizon))
+        inside = v > final.delta if final.mode == "avoid" else v < final.delta
+        learned = v > 0 if final.mode == "avoid" else v < 0
+        record["paper_setting"] = {"delta": final.delta, "certified": final.certified,
+                                   "certified_volume": float(inside.float().mean()),
+                                   "learned_volume": float(learned.float().mean()),
+                                   "seconds": time.perf_counter() - t1}
+    return record
+
+
+def plot(results: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name, rec in results["systems"].items():
+        t = [r["wall_s_at_evaluation"] / 60 for r in rec["rounds"]]
+        c = [r["certified_volume"] for r in rec["rounds"]]
+        lv = [r["learned_volume"] for r in rec["rounds"]]
+        line, = ax.plot(t, c, "o-", label=f"{name}: certified")
+        ax.plot(t, lv, "--", color=line.get_color(), alpha=0.6, label=f"{name}: learned")
+    ax.set_xlabel("wall time of refinement (min, one CPU thread)")
+    ax.set_ylabel("fraction of the domain")
+    ax.set_title("Verification-guided refinement: certified volume per round")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    FIGURE.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(FIGURE, dpi=120)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--systems", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench-refine")
+    ap.add_argument("--validate", type=int, default=20000,
+                    help="fresh states validating each round's certified set")
+    ap.add_argument("--max-rounds", type=int, default=None, help="pause after this round")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--plot-only", action="store_true")
+    args = ap.parse_args()
+    set_threads(args.threads)
+    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
+    if not args.plot_only:
+        for name in args.systems:
+            rec = run_system(name, args.runs, args.validate, args.max_rounds, args.threads)
+            # re-read: another process may have written other systems meanwhile
+            results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
+            results["systems"][name] = rec
+            results["machine"] = {"cpu": platform.machine(), "torch": torch.__version__,
+                                  "threads": args.threads}
+            write_json_atomic(RESULTS, results)
+            best = rec["rounds"][rec["best_round"]] if rec["best_round"] >= 0 else None
+            print(f"{name}: {len(rec['rounds'])} evaluations, best round {rec['best_round']} "
+                  f"certified {rec['best_certified_volume']:.4f} "
+                  f"(learned {best['learned_volume']:.4f}) -- {rec['stopped']}"
+                  if best else f"{name}: no round certified")
+            if "paper_setting" in rec:
+                print(f"  paper setting: {rec['paper_setting']}")
+    plot(results)
+
+
+if __name__ == "__main__":
+    main()
