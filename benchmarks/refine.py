@@ -9,7 +9,9 @@ certified set on ``--validate`` fresh states), then verifies the best model at t
 network (``poor``, from ``../shared/reference/``). Run directories live in ``--runs`` (default
 ``runs/bench-refine/<system>``) and are resumed, so the benchmark can be run in pieces
 (``--max-rounds``). Results: ``benchmarks/results/refine.json`` (merged per system) and
-``docs/figures/refine-certified-vs-wall.png``.
+``docs/figures/refine-certified-vs-wall.png``; with ``--figures`` also
+``docs/figures/refine-<system>-rounds.png`` (learned and certified sets, Dubins3D with the true
+boundary, for round 0, the best and the last round).
 
     python benchmarks/refine.py --systems rocket-landing --max-rounds 4     # a piece
     python benchmarks/refine.py --systems rocket-landing                     # finish it
@@ -50,7 +52,7 @@ SETTINGS = {
     "dubins3d-avoid": dict(config=dict(rounds=6, steps_per_round=300, patience=2), probes=10000),
     "poor": dict(config=dict(rounds=8, steps_per_round=200, points=2000, focus_points=500,
                              band_points=500, supervision_points=1000, patience=3),
-                 probes=6000),
+                 probes=4000),
 }
 
 
@@ -130,6 +132,69 @@ def plot(results: dict) -> None:
     fig.savefig(FIGURE, dpi=120)
 
 
+def _round_figure(name: str, vf, delta: float, title: str):
+    from hj_envs import plotting
+
+    if name == "rocket-landing":
+        return plotting.plot_rocket_slices(vf, delta, n_trajectories=3, resolution=121,
+                                           title=title)
+    if name == "multi-vehicle-collision":
+        return plotting.plot_multivehicle_slices(vf, delta, resolution=121, title=title)
+    truth = None
+    gt = ROOT / "tests" / "fixtures" / "dubins3d-avoid-gt.npz"
+    if gt.exists():
+        from hjr.loading import load_model
+
+        truth = load_model(str(gt))
+    return plotting.plot_dubins3d_slices(learned=vf, delta=delta, truth=truth, resolution=121,
+                                         title=title)
+
+
+def round_figures(results: dict, runs: Path) -> None:
+    """Per system: slices of the learned and certified sets (Dubins3D: and the true boundary)
+    for round 0, the best round and the last round, stacked in one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+
+    from training.io import load_value_function
+
+    for name, rec in results["systems"].items():
+        rows = sorted({0, max(rec["best_round"], 0), rec["rounds"][-1]["round"]})
+        images = []
+        for r in rows:
+            path = runs / name / "rounds" / f"round-{r:03d}"
+            if not (path / "model.json").exists():
+                continue
+            vf = load_value_function(path)
+            h = rec["rounds"][r]
+            label = "best, " if r == rec["best_round"] else ""
+            fig = _round_figure(name, vf, h["delta"] if h["certified_volume"] > 0 else None,
+                                f"{name}, round {r} ({label}learned {h['learned_volume']:.3f}, "
+                                f"certified {h['certified_volume']:.3f} of the domain)")
+            tmp = FIGURE.parent / f".refine-{name}-{r}.png"
+            fig.savefig(tmp, dpi=90)
+            plt.close(fig)
+            images.append(mpimg.imread(tmp))
+            tmp.unlink()
+        if not images:
+            continue
+        h = sum(im.shape[0] for im in images)
+        w = max(im.shape[1] for im in images)
+        fig = plt.figure(figsize=(w / 90, h / 90), dpi=90)
+        y = 1.0
+        for im in images:
+            frac = im.shape[0] / h
+            ax = fig.add_axes([0, y - frac, im.shape[1] / w, frac])
+            ax.imshow(im)
+            ax.axis("off")
+            y -= frac
+        fig.savefig(FIGURE.parent / f"refine-{name}-rounds.png", dpi=90)
+        plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--systems", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
@@ -139,6 +204,8 @@ def main() -> None:
     ap.add_argument("--max-rounds", type=int, default=None, help="pause after this round")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--plot-only", action="store_true")
+    ap.add_argument("--figures", action="store_true",
+                    help="also draw the sets of round 0, the best and the last round per system")
     args = ap.parse_args()
     set_threads(args.threads)
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
@@ -159,6 +226,8 @@ def main() -> None:
             if "paper_setting" in rec:
                 print(f"  paper setting: {rec['paper_setting']}")
     plot(results)
+    if args.figures:
+        round_figures(results, args.runs)
 
 
 if __name__ == "__main__":

@@ -16,12 +16,14 @@ Each round has two halves:
                                                 +  band points
          + w_sup * mean s(V(x_k, tau_k), J_k)   over supervision rows,
 
-   where ``r_HJB`` is the HJB-VI residual (:func:`training.losses.hjb_residual`) and ``s`` the
-   one-sided rollout loss (:func:`training.losses.rollout_bound_loss`): a successful rollout bounds
-   the true value (avoid: ``V* >= J``; reach: ``V* <= J``), so ``V`` is pulled to that side of
-   ``J``; a failed rollout says the induced policy fails from there, so ``V`` is pulled to
-   ``J``'s side of failure (which is what the verification will find). Sound bound rows are kept
-   across rounds (the bound holds whatever policy produced it, up to ``supervision_pool`` rows);
+   (plus ``mean |V(x, 0) - l(x)|`` for the vanilla and residual forms, where the terminal
+   condition is not built in), where ``r_HJB`` is the HJB-VI residual
+   (:func:`training.losses.hjb_residual`) and ``s`` the one-sided rollout loss
+   (:func:`training.losses.rollout_bound_loss`): a successful rollout bounds the true value
+   (avoid: ``V* >= J``; reach: ``V* <= J``), so ``V`` is pulled to that side of ``J``; a failed
+   rollout says the induced policy fails from there, so ``V`` is pulled to ``J``'s side of
+   failure (which is what the verification will find). Sound bound rows are kept across rounds
+   (the bound holds whatever policy produced it, up to ``supervision_pool`` rows);
    failed-rollout rows only from the latest round, since they describe that round's policy.
 
 The loop keeps the model with the largest certified volume (``best/model.json``), never a worse
@@ -77,6 +79,8 @@ class RefineConfig:
         supervision_points: rollout supervision rows per step; 0 turns the rollout loss off.
         supervision_weight: ``w_sup``.
         supervision_pool: most sound rollout rows kept across rounds (newest first).
+        boundary_weight: weight of the terminal loss ``mean |V(x, 0) - l(x)|`` on a quarter of the
+            uniform points, for the ``vanilla`` and ``residual`` forms (``exact`` has it built in).
         patience: rounds without growth of the certified volume before the loop stops.
         min_gain: growth smaller than this (absolute volume fraction) counts as none.
         loss_norm: ``"l1"`` or ``"l2"`` for both losses.
@@ -94,6 +98,7 @@ class RefineConfig:
     supervision_points: int = 4000
     supervision_weight: float = 1.0
     supervision_pool: int = 400_000
+    boundary_weight: float = 1.0
     patience: int = 2
     min_gain: float = 0.0
     loss_norm: str = "l1"
@@ -116,7 +121,7 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("supervision_weight", "min_gain"):
+        for name in ("supervision_weight", "min_gain", "boundary_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -274,6 +279,11 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
         v, gx, gt = vf.value_gradient_dtau(x.to(device), tau.to(device))
         pde = reduce(hjb_residual(system, x.to(device), v, gx, gt), config.loss_norm)
         loss = pde
+        if vf.parameterization != "exact":  # the terminal condition V(x, 0) = l(x) is not built in
+            x0 = xs[0][: max(1, config.points // 4)]
+            v0 = vf.value(x0.to(device), torch.zeros(x0.shape[0], device=device))
+            loss = loss + config.boundary_weight * reduce(v0 - system.target(x0.to(device)),
+                                                          config.loss_norm)
         sup = None
         if n_sup:
             idx = torch.randint(sup_x.shape[0], (n_sup,), generator=g)
