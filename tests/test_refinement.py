@@ -135,3 +135,28 @@ def test_refine_rejects_bad_evaluations_and_configs(tmp_path):
         RefineConfig(lr=float("nan"))
     with pytest.raises(TypeError, match="NeuralValueFunction"):
         refine(object(), bad, tmp_path / "b")
+
+
+def test_hjr_refine_pauses_resumes_and_certifies(tmp_path, capsys):
+    from hjr.main import main
+    from safety_filter.certificate import read_certificate
+    from training.io import load_value_function, save_value_function
+
+    system = SingleIntegrator(dim=2, mode="avoid")
+    vf = random_value_function(system, width=16, depth=1, seed=1, omega_0=10.0, output_scale=3.0)
+    save_value_function(vf, tmp_path / "start")
+    args = ["refine", str(tmp_path / "start"), "--out", str(tmp_path / "run"), "--rounds", "2",
+            "--steps-per-round", "30", "--points", "300", "--focus-points", "50",
+            "--band-points", "50", "--supervision-points", "100", "--lr", "1e-3", "--probes",
+            "300", "--round-epsilon", "0.05", "--round-beta", "0.01", "--epsilon", "0.05",
+            "--beta", "0.01", "--dt", "0.02", "--threads", "1", "--quiet"]
+    assert main(args + ["--max-rounds", "1"]) == 0
+    assert "paused" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "certificate.json").exists()
+    code = main(args + ["--resume"])
+    out = capsys.readouterr().out
+    assert "round  learned  certified" in out and "certificate of" in out
+    best = load_value_function(tmp_path / "run" / "best")
+    cert = read_certificate(tmp_path / "run" / "certificate.json", best)  # bound to the best model
+    assert code == (0 if cert["converged"] else 1)
+    assert cert["extra"]["refinement"]["rounds"] == 3
