@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--modes", nargs="+", default=["switch", "smooth"],
-                   choices=["switch", "smooth"])
+                   choices=["switch", "smooth", "barrier"])
     p.add_argument("--models", nargs="+", default=list(ENV_IDS), choices=list(ENV_IDS))
     p.add_argument("--out", default=str(ROOT / "benchmarks/results/filter_throughput.json"))
     args = p.parse_args(argv)

@@ -1,6 +1,7 @@
 """The batched safety-filter core: the switching rule of
 :class:`~safety_filter.wrapper.SafetyFilterWrapper` on ``B`` rows at once, with no Gymnasium in it,
-and a smooth (control-barrier-function projection) mode beside it (:class:`SafetyFilter`).
+and beside it a smooth mode (the smallest passing correction where switching would act) and a
+barrier mode (control-barrier-function projection) (:class:`SafetyFilter`).
 
 The switching rule (``mode="switch"``; with an explicit ``margin`` bit for bit the single
 wrapper's). For each row ``i`` with state ``x_i`` (``[n]``), agent action ``a_i`` (``[m]``, in ``[-1, 1]``
@@ -18,6 +19,20 @@ after clipping) and the env's step ``dt``:
   ``s_i <- s_i + dt`` (the time-varying policy from the last state that passed); reach uses
   ``tau_i = clip(time_left_i, 0, T)``. One batched value-and-gradient call for those rows only.
   The control is mapped back to an action, ``clip(2 (u - lo) / (hi - lo) - 1, -1, 1)``.
+* plan restart (avoid): a running plan whose elapsed time has reached the horizon
+  (``s_i >= T``, :meth:`SafetyFilter.plan_expired`) has used up its guarantee. If the row's
+  current state lies in the certified set, ``V(x_i, T) > delta`` (:meth:`SafetyFilter.certified`,
+  one value query for those rows only), the plan restarts from it: ``s_i = 0``, ``tau_i = T``,
+  a fresh guarantee of ``T`` from a state the certificate covers (``FilterInfo.restarted``).
+  If it does not, nothing is certified from there (``FilterInfo.expired``): the row applies the
+  longest-horizon optimal control of the learned value, ``u*(x_i, grad V(x_i, T))``
+  (``backup_tau = T``), a best effort with no guarantee, and repeats the check on every later
+  step (``s_i`` keeps growing past ``T``), so a certified plan restarts as soon as the state is
+  back in the set. Why ``tau = T`` and not ``tau = 0`` (the optimal control for the obstacle term
+  ``l`` alone, the rule before): on 4,096 greedy 9-D episodes (margin 0.02) 2,490 episodes
+  reached a plan that had run out outside the set; 5 of them collided under ``tau = 0``, 2 under
+  ``tau = T`` (``benchmarks/results/vector_filter_demo.json``, ``filtered_margin_0.02`` against
+  ``expired_plan_tau0_margin_0.02``); ``l`` only looks at the distance now.
 
 ``delta`` is the certificate's level, or the band-specific level when the certificate (or the
 ``band`` given) carries one, as the single-env wrapper chooses it.
@@ -54,11 +69,19 @@ from safety_filter.projection import project_halfspace_box
 __all__ = ["DEFAULT_GAMMA_DT", "FilterInfo", "MARGIN_SAMPLES", "MODES", "SafetyFilter",
            "filter_levels"]
 
-MODES = ("switch", "smooth")
+MODES = ("switch", "smooth", "barrier")
+#: smooth mode's re-linearisations of the one-step look-ahead value (:class:`SafetyFilter`)
+SMOOTH_ITERATIONS = 3
+#: smooth mode's default hold: agent steps after a correction that must pass too
+SMOOTH_HOLD = 3
+#: smooth mode aims this far (relative to ``max(|level|, 1)``) inside the pass test's level
+SMOOTH_SLACK = 1e-4
 #: samples of the recovered set behind the derived default margin (:meth:`SafetyFilter.default_margin`)
 MARGIN_SAMPLES = 4096
-#: smooth mode's default ``gamma * dt`` (``gamma = DEFAULT_GAMMA_DT / dt``)
+#: barrier mode's default ``gamma * dt`` (``gamma = DEFAULT_GAMMA_DT / dt``)
 DEFAULT_GAMMA_DT = 0.25
+#: a plan has run its horizon when ``elapsed >= T * (1 - PLAN_EXPIRY_RTOL)`` (rounding of ``s + dt``)
+PLAN_EXPIRY_RTOL = 1e-9
 
 
 
@@ -128,23 +151,31 @@ def filter_levels(value_function: ValueFunction, certificate: Any, band: Any = N
 class FilterInfo:
     """Per-row outcome of :meth:`SafetyFilter.filter` (all tensors on the states' device).
 
-    * ``active``: ``[B]`` bool, the backup control replaced the agent's action;
+    * ``active``: ``[B]`` bool, the filter replaced the agent's action;
     * ``lookahead_value``: ``[B]``, ``V`` at the state the agent's action leads to (value dtype;
-      smooth mode: the state the projected action leads to);
-    * ``backup_tau``: ``[B]`` float64, the ``tau`` of the backup control, NaN where inactive;
+      smooth and barrier modes: the state the corrected action leads to, where it was applied);
+    * ``backup_tau``: ``[B]`` float64, the ``tau`` of the backup control, NaN where it was not
+      applied;
     * ``agent_action``: ``[B, m]`` float32, the agent's action as given (not clipped);
     * ``applied_action``: ``[B, m]`` float32, the action to send to the env;
     * ``plan_elapsed``: ``[B]`` float64, time into each row's backup plan after this step, NaN for
       rows without a plan (pass it back on the next call);
     * ``fallback``: ``[B]`` bool, the backup control (the switching rule's optimal control) was
-      applied; in ``"switch"`` mode the same as ``active``; in ``"smooth"`` mode the rows whose
-      barrier condition no action in the box met (``infeasible``) or whose projected action failed
-      the look-ahead check;
-    * ``infeasible``: ``[B]`` bool, ``"smooth"`` only: no action in the box meets the barrier
-      condition (all False in ``"switch"`` mode).
+      applied; in ``"switch"`` mode the same as ``active``; in ``"smooth"`` mode the changed rows
+      where no passing correction no larger than the backup's change was found; in ``"barrier"``
+      mode the rows whose barrier condition no action in the box met (``infeasible``) or whose
+      projected action failed the look-ahead check;
+    * ``infeasible``: ``[B]`` bool, ``"barrier"`` only: no action in the box meets the barrier
+      condition (all False in the other modes);
+    * ``restarted``: ``[B]`` bool, avoid: the row's backup plan had run its full horizon and
+      restarted from the current state, which lies in the certified set (module docstring);
+    * ``expired``: ``[B]`` bool, avoid: the row's plan has run its full horizon and the current
+      state is outside the certified set: the backup control applied (``tau = T``) carries no
+      guarantee.
 
     ``active`` is ``True`` wherever the filter changed the agent's action: the backup in
-    ``"switch"`` mode; the projection or the backup in ``"smooth"`` mode.
+    ``"switch"`` mode; the correction or the backup in ``"smooth"`` mode (the same rows as switch
+    mode on the same inputs); the projection or the backup in ``"barrier"`` mode.
     """
 
     active: torch.Tensor
@@ -155,6 +186,8 @@ class FilterInfo:
     plan_elapsed: torch.Tensor
     fallback: torch.Tensor
     infeasible: torch.Tensor
+    restarted: torch.Tensor
+    expired: torch.Tensor
 
 
 class SafetyFilter:
@@ -168,7 +201,44 @@ class SafetyFilter:
     that passed (with the certificate's probability, by volume, up to the env's step being
     coarser than the verification's; see :mod:`safety_filter.wrapper`).
 
-    **smooth** (``mode="smooth", gamma=...``): the smallest change of the (clipped) agent action
+    **smooth** (``mode="smooth", hold=3``): switch mode with the backup replaced by a smaller
+    correction where one exists. Rows whose agent action passes the look-ahead check keep it
+    (exactly the rows switch mode keeps). On the rows switch mode acts on, with ``a0`` the clipped
+    agent action and ``a_b`` switch mode's backup action (same plan, same ``tau``):
+
+    * the correction is the smallest change of ``a0`` whose look-ahead passes, and after which
+      the agent's own action ``a0``, held for ``hold`` more steps, passes too:
+      ``V(x_j, T) > delta + margin`` for ``x_1 = Phi(x, u(a))``, ``x_{j+1} = Phi(x_j, u(a0))``,
+      ``j = 1 .. hold + 1`` (reach: ``V(x_j, tau' - (j - 1) dt) < delta - margin``). The hold
+      keeps a correction from leaving the state where the agent's next action fails again at once
+      (with ``hold = 0`` the corrections ride the boundary and change more steps: 61,530 against
+      switch mode's 57,251 on the Dubins3D demo; ``hold >= 3`` gives 57,251).
+    * it is found by linearising the step closest to failing in the action,
+      ``V(x_j(a)) ~ V(x_j(a_k)) + g . (a - a_k)`` (``g`` by autograd through the env's integrator
+      times the network's gradient, :meth:`hold_value_gradient`), and projecting ``a0`` exactly
+      onto that half-space intersected with ``[-1, 1]^m``
+      (:func:`safety_filter.projection.project_halfspace_box`), aiming ``SMOOTH_SLACK`` inside;
+      ``SMOOTH_ITERATIONS`` re-linearisations at the latest candidate;
+    * it is applied only if, as the float32 action the env receives, its nonlinear look-ahead
+      passes and ``||a - a0|| <= ||a_b - a0||``; then the row's plan is dropped (as when the
+      agent's action passes: the next state is inside ``{V > delta + margin}``, a valid start for
+      a later plan). Otherwise the row gets ``a_b`` with switch mode's plan
+      (``FilterInfo.fallback``).
+
+    What smooth mode guarantees (by construction, tested row by row against switch mode): on the
+    same states, actions and plans it changes exactly the actions switch mode changes, by no
+    more than switch mode (``||applied - agent||``), and every applied action passes the same
+    look-ahead check or is the verified backup plan, so it keeps switch mode's guarantee. It does
+    not promise fewer changed steps along a trajectory: those depend on where each filter leaves
+    the state. On the 4,096-episode Dubins3D demo (margin 0.02) it changed 57,251 steps, as many
+    as switch mode, 3,643 of them by a correction instead of the backup, with mean change 1.729
+    per changed step (switch 1.787) and total change 99,014 (switch 102,321)
+    (``benchmarks/results/vector_filter_demo.json``). For that agent most changed steps are
+    forced: from the first failing step of a head-on approach only the full turn passes, so the
+    count is set by when the filter first acts; acting earlier (barrier mode, any ``gamma``, or a
+    larger margin) changed more steps, not fewer.
+
+    **barrier** (``mode="barrier", gamma=...``): the smallest change of the (clipped) agent action
     ``a0`` that keeps a control-barrier-function condition on the learned ``V``, then the switching
     rule's look-ahead check on the result. With ``h`` the barrier:
 
@@ -198,12 +268,14 @@ class SafetyFilter:
     action in the box meets the condition (``info.infeasible``), and rows whose projected action
     fails the switching look-ahead check, get the switching backup plan (``info.fallback``).
 
-    What smooth mode guarantees: the barrier condition is on the *learned* ``V``; it is not what
+    What barrier mode guarantees: the barrier condition is on the *learned* ``V``; it is not what
     the certificate verified (the certificate covers the backup plan's rollouts, not trajectories
     that keep ``dV/dt >= -gamma h``), so the projection by itself carries no verified guarantee.
     The safety net does: every applied action either passes the same look-ahead check as
-    ``"switch"`` mode or is the verified backup plan, so smooth mode keeps switch mode's guarantee
-    and only changes which passing action is applied.
+    ``"switch"`` mode or is the verified backup plan, so barrier mode keeps switch mode's
+    guarantee and only changes which passing action is applied. It acts before switch mode would
+    (where ``h`` falls fast), so it changes more steps, each by less (Dubins3D demo, margin 0.02,
+    ``gamma = 5/s``: 75,522 changed steps at 1.388 per changed step, switch 57,251 at 1.787).
 
     **margin**: how far inside the level the look-ahead value must stay. Default (``None``): the
     largest one-step change of ``V(., T)`` towards the boundary over one env step,
@@ -219,21 +291,23 @@ class SafetyFilter:
         certificate: the verified level (see :func:`delta_from_certificate`);
             a certificate of another model is refused.
         margin: value units ``>= 0``, or None for the derived default (above).
-        mode: ``"switch"`` or ``"smooth"``.
+        mode: ``"switch"``, ``"smooth"`` or ``"barrier"``.
         band: as :class:`~safety_filter.wrapper.SafetyFilterWrapper`'s ``band``.
         dt: the env's step (seconds); integrator, substeps: the env's integrator (``"rk4"`` or
             ``"euler"``) and integration steps per env step. :meth:`for_env` reads all three
             from an hj_envs env or vector env.
-        gamma: the barrier's rate (1/s, ``> 0``), smooth mode only; default ``DEFAULT_GAMMA_DT
-            / dt``. Larger: the filter acts later, closer to the boundary.
+        gamma: the barrier's rate (1/s, ``> 0``), barrier mode only; default
+            ``DEFAULT_GAMMA_DT / dt``. Larger: the filter acts later, closer to the boundary.
+        hold: smooth mode only (integer ``>= 0``, default ``SMOOTH_HOLD``): the agent steps after
+            a correction whose look-ahead must pass as well.
         margin_samples, margin_seed: the derived margin's sample count and seed.
     """
 
     def __init__(self, value_function: ValueFunction, certificate: Any,
                  margin: float | None = None, mode: str = "switch", *, dt: float,
                  integrator: str = "rk4", substeps: int = 1, band: Any = None,
-                 gamma: float | None = None, margin_samples: int = MARGIN_SAMPLES,
-                 margin_seed: int = 0):
+                 gamma: float | None = None, hold: int | None = None,
+                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if margin is not None and (not np.isfinite(margin) or margin < 0):
@@ -244,20 +318,26 @@ class SafetyFilter:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be finite and > 0, got {dt}")
-        if gamma is not None and mode != "smooth":
-            raise ValueError(f"gamma applies to mode='smooth' only (mode is {mode!r})")
+        if gamma is not None and mode != "barrier":
+            raise ValueError(f"gamma applies to mode='barrier' only (mode is {mode!r})")
         if gamma is not None and not (np.isfinite(gamma) and gamma > 0):
             raise ValueError(f"gamma must be finite and > 0, got {gamma}")
+        if hold is not None and mode != "smooth":
+            raise ValueError(f"hold applies to mode='smooth' only (mode is {mode!r})")
+        if hold is not None and (int(hold) != hold or hold < 0):
+            raise ValueError(f"hold must be an integer >= 0, got {hold}")
         self.value_function = value_function
         self.system: ControlAffineSystem = value_function.system
-        if mode == "smooth" and type(self.system.control_set).__name__ != "Box":
-            raise ValueError(f"mode='smooth' needs a box control set, {self.system.name} has "
+        if mode != "switch" and type(self.system.control_set).__name__ != "Box":
+            raise ValueError(f"mode={mode!r} needs a box control set, {self.system.name} has "
                              f"{type(self.system.control_set).__name__}")
         self.delta, self.certified_delta, self.band_delta = filter_levels(
             value_function, certificate, band)
         self.mode = mode
         self.dt, self.substeps, self.integrator = float(dt), int(substeps), integrator
-        self.gamma = (None if mode != "smooth" else
+        self.hold = (None if mode != "smooth" else int(hold) if hold is not None
+                     else SMOOTH_HOLD)
+        self.gamma = (None if mode != "barrier" else
                       float(gamma) if gamma is not None else DEFAULT_GAMMA_DT / self.dt)
         self._integrate = INTEGRATORS[integrator]
         self._h = self.dt / self.substeps
@@ -290,8 +370,8 @@ class SafetyFilter:
     @classmethod
     def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
                 margin: float | None = None, mode: str = "switch", band: Any = None, *,
-                gamma: float | None = None, margin_samples: int = MARGIN_SAMPLES,
-                margin_seed: int = 0) -> SafetyFilter:
+                gamma: float | None = None, hold: int | None = None,
+                margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0) -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
         base = env.unwrapped
@@ -304,7 +384,7 @@ class SafetyFilter:
                              f"system is {base.system.spec()}")
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
-                   margin_samples=margin_samples, margin_seed=margin_seed)
+                   hold=hold, margin_samples=margin_samples, margin_seed=margin_seed)
 
     # ------------------------------------------------------------------ pieces
     def control_of(self, actions: torch.Tensor) -> torch.Tensor:
@@ -334,6 +414,20 @@ class SafetyFilter:
         if self.system.mode == "avoid":
             return value > self.delta + self.margin
         return value < self.delta - self.margin
+
+    def plan_expired(self, elapsed: torch.Tensor | float) -> torch.Tensor | bool:
+        """Whether a running avoid plan with elapsed time ``elapsed`` (``[B]`` or a float; NaN: no
+        plan, never expired) has run its full horizon: ``elapsed >= T`` up to the rounding of
+        ``s <- s + dt`` (a relative ``1e-9``), i.e. its ``tau = max(T - s, 0)`` is 0."""
+        return elapsed >= float(self.system.horizon) * (1.0 - PLAN_EXPIRY_RTOL)
+
+    def certified(self, states: torch.Tensor) -> torch.Tensor:
+        """``[R, n] -> [R]`` bool: ``V(x, T) > delta`` (avoid; reach ``<``) at the filter level
+        ``delta`` (no margin): the states a new backup plan is certified from. One value query
+        on ``float32`` states (the single wrapper's fast path makes the same call)."""
+        with torch.no_grad():
+            v = self.value_function.value(states.to(torch.float32), float(self.system.horizon))
+        return v > self.delta if self.system.mode == "avoid" else v < self.delta
 
     def safe_action(self, states: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
         """``clip(2 (u* - lo) / (hi - lo) - 1, -1, 1)`` with ``u* = u*(x, grad V(x, tau))``:
@@ -411,39 +505,169 @@ class SafetyFilter:
 
         if self.mode == "smooth":
             return self._filter_smooth(states, a, tau_next, t_left, elapsed)
+        if self.mode == "barrier":
+            return self._filter_barrier(states, a, tau_next, t_left, elapsed)
         nxt = self.lookahead(states, self.control_of(a))
         with torch.no_grad():
             value = self.value_function.value(nxt.to(torch.float32), tau_next)
         active = ~self.passes(value)
         applied = a.clone()
-        rows, started, tau, backup_tau, new_elapsed = self._backup_plan(active, elapsed, t_left)
+        rows, started, tau, backup_tau, new_elapsed, restarted, expired = self._backup_plan(
+            active, elapsed, t_left, states)
         if rows.numel():
             applied[rows] = self.safe_action(states[rows], tau)
         return applied, FilterInfo(active=active, lookahead_value=value, backup_tau=backup_tau,
                                    agent_action=a, applied_action=applied,
                                    plan_elapsed=new_elapsed, fallback=active,
-                                   infeasible=torch.zeros_like(active))
+                                   infeasible=torch.zeros_like(active), restarted=restarted,
+                                   expired=expired)
 
     def _backup_plan(self, backup: torch.Tensor, elapsed: torch.Tensor,
-                     t_left: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+                     t_left: torch.Tensor | None, states: torch.Tensor
+                     ) -> tuple[torch.Tensor, ...]:
         """The backup plan of the rows ``backup`` (``[B]`` bool) marks, from ``elapsed`` (``[B]``,
-        NaN: no plan) and, for reach, ``t_left`` (``[B]``; None for avoid):
-        ``(rows [R], started [B], tau [R], backup_tau [B] (NaN elsewhere), new_elapsed [B])``.
-        Avoid: a plan starts at ``s = 0`` and runs ``tau = max(T - s, 0)``; reach:
-        ``tau = clip(time_left, 0, T)``. ``new_elapsed`` is ``s + dt`` on backup rows, else NaN."""
+        NaN: no plan), the rows' current ``states`` (``[B, n]``) and, for reach, ``t_left``
+        (``[B]``; None for avoid): ``(rows [R], started [B], tau [R], backup_tau [B] (NaN
+        elsewhere), new_elapsed [B], restarted [B], expired [B])``. Avoid: a plan starts at
+        ``s = 0`` and runs ``tau = max(T - s, 0)``; an expired plan (``s >= T``) restarts at
+        ``s = 0`` where the current state is certified, and runs ``tau = T`` where it is not
+        (module docstring); reach: ``tau = clip(time_left, 0, T)``. ``new_elapsed`` is
+        ``s + dt`` on backup rows, else NaN."""
         horizon = float(self.system.horizon)
         started = torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
+        restarted = torch.zeros_like(backup)
+        expired = torch.zeros_like(backup)
+        if t_left is None:
+            ran_out = torch.nonzero(backup & self.plan_expired(elapsed)).flatten()
+            if ran_out.numel():
+                ok = self.certified(states[ran_out])
+                restarted[ran_out[ok]] = True
+                expired[ran_out[~ok]] = True
+                started = torch.where(restarted, torch.zeros_like(started), started)
         nan = torch.full_like(elapsed, float("nan"))
         backup_tau = nan.clone()
         rows = torch.nonzero(backup).flatten()
         if t_left is None:
             tau = (horizon - started[rows]).clamp(min=0.0)
+            tau = torch.where(expired[rows], torch.full_like(tau, horizon), tau)
         else:
             tau = t_left[rows].clamp(0.0, horizon)
         backup_tau[rows] = tau
-        return rows, started, tau, backup_tau, torch.where(backup, started + self.dt, nan)
+        return (rows, started, tau, backup_tau, torch.where(backup, started + self.dt, nan),
+                restarted, expired)
 
     # ------------------------------------------------------------------ smooth mode
+    def hold_value_gradient(self, states: torch.Tensor, actions: torch.Tensor,
+                            agent: torch.Tensor, hold: int, tau_next: torch.Tensor | float,
+                            gradient: bool = True
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The look-ahead of ``actions`` for one step, then of the agent's ``agent`` held for
+        ``hold`` more steps (actions in ``[-1, 1]``): ``(v [B, hold + 1], worst [B], g [B, m])``
+        with ``v[:, j] = V(x_{j+1}, tau'_j)`` (avoid ``tau' = T``; reach ``tau'_j = clip(tau_next
+        - j dt, 0, T)``), ``worst`` the index of the step closest to failing the pass test, and
+        ``g = d v[:, worst] / d actions`` (the network's gradient at that state, through the
+        integrator by autograd; float64; None when ``gradient`` is False: values only)."""
+        avoid = self.system.mode == "avoid"
+        horizon = float(self.system.horizon)
+        av = actions.to(torch.float64).detach().requires_grad_(gradient)
+        u_agent = self.control_of(agent)
+        xs = []
+        with torch.set_grad_enabled(gradient):
+            x = self.lookahead(states.to(torch.float64), self.control_of(av))
+            xs.append(x)
+            for _ in range(hold):
+                x = self.lookahead(x, u_agent)
+                xs.append(x)
+        vs, ps = [], []
+        for j, xj in enumerate(xs):
+            if avoid:
+                tj: torch.Tensor | float = tau_next
+            else:
+                tj = (torch.as_tensor(tau_next, dtype=torch.float64) - j * self.dt).clamp(
+                    0.0, horizon)
+            with torch.no_grad():
+                if gradient:
+                    v, p = self.value_function.value_and_gradient(
+                        xj.detach().to(torch.float32), tj)
+                    ps.append(p.to(torch.float64))
+                else:
+                    v = self.value_function.value(xj.to(torch.float32), tj)
+            vs.append(v.double())
+        v = torch.stack(vs, -1)
+        worst = (v if avoid else -v).argmin(-1)
+        if not gradient:
+            return v, worst, None
+        outs = [ps[j] * (worst == j)[:, None] for j in range(len(xs))]
+        (g,) = torch.autograd.grad(xs, av, grad_outputs=outs)
+        return v, worst, g
+
+    def _filter_smooth(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
+                       t_left: torch.Tensor | None, elapsed: torch.Tensor
+                       ) -> tuple[torch.Tensor, FilterInfo]:
+        nxt = self.lookahead(states, self.control_of(a))
+        with torch.no_grad():
+            value = self.value_function.value(nxt.to(torch.float32), tau_next)
+        fail = ~self.passes(value)  # exactly the rows switch mode acts on
+        applied = a.clone()
+        rows, started, tau, backup_tau, new_elapsed, restarted, expired = self._backup_plan(
+            fail, elapsed, t_left, states)
+        fallback = fail.clone()
+        if rows.numel():
+            backup = self.safe_action(states[rows], tau)  # switch mode's action on these rows
+            x = states[rows]
+            a0 = a[rows].to(torch.float64).clamp(-1.0, 1.0)
+            tn = tau_next if not isinstance(tau_next, torch.Tensor) else tau_next[rows]
+            sign = 1.0 if t_left is None else -1.0  # avoid: V' > level; reach: V' < level
+            level = self.delta + sign * self.margin
+            slack = SMOOTH_SLACK * max(abs(level), 1.0)
+            r = rows.numel()
+            ok = torch.zeros(r, dtype=torch.bool, device=a.device)
+            best = a0.clone()
+            hold = int(self.hold)
+            cand = a0.clone()
+            for _ in range(SMOOTH_ITERATIONS):
+                todo = torch.nonzero(~ok).flatten()
+                if not todo.numel():
+                    break
+                tt = tn if not isinstance(tn, torch.Tensor) else tn[todo]
+                v_all, worst, g = self.hold_value_gradient(x[todo], cand[todo], a0[todo],
+                                                           hold, tt)
+                v_c = v_all.gather(1, worst[:, None])[:, 0]
+                # sign (v_c + g . (a - cand)) >= sign level + slack: a half-space in a
+                w = sign * g
+                b = sign * level + slack - sign * v_c + (w * cand[todo]).sum(-1)
+                proj, _, feasible = project_halfspace_box(a0[todo], w, b)
+                cand[todo] = torch.where(feasible[:, None], proj, cand[todo])
+                v_new, _, _ = self.hold_value_gradient(x[todo], cand[todo], a0[todo], hold,
+                                                       tt, gradient=False)
+                met = (sign * (v_new - level) > 0).all(-1) & feasible
+                best[todo] = torch.where(met[:, None], cand[todo], best[todo])
+                ok[todo] = met
+            cand32 = best.to(torch.float32)
+            # the look-ahead check on the action as applied (float32), as switch mode's
+            nx = self.lookahead(x, self.control_of(cand32))
+            with torch.no_grad():
+                check = self.value_function.value(nx.to(torch.float32), tn)
+            smaller = ((cand32.double() - a0).norm(dim=-1)
+                       <= (backup.double() - a0).norm(dim=-1))
+            take = ok & self.passes(check) & smaller  # a passing correction, no larger than
+            act = torch.where(take[:, None], cand32, backup)  # switch mode's change
+            applied[rows] = act
+            kept = rows[take]
+            fallback[kept] = False
+            value[kept] = check[take].to(value.dtype)
+            nan = float("nan")
+            new_elapsed[kept] = nan  # a passing action drops the plan, as in switch mode
+            backup_tau[kept] = nan
+            restarted[kept] = False
+            expired[kept] = False
+        return applied, FilterInfo(active=fail, lookahead_value=value, backup_tau=backup_tau,
+                                   agent_action=a, applied_action=applied,
+                                   plan_elapsed=new_elapsed, fallback=fallback,
+                                   infeasible=torch.zeros_like(fail), restarted=restarted,
+                                   expired=expired)
+
+    # ------------------------------------------------------------------ barrier mode
     def barrier_halfspace(self, states: torch.Tensor, tau: torch.Tensor | float
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The barrier condition as a half-space in the action (class docstring):
@@ -487,7 +711,7 @@ class SafetyFilter:
             b = drift + gamma * (v.double() - self.delta + self.margin)
         return w, b, v, grad
 
-    def _filter_smooth(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
+    def _filter_barrier(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
                        t_left: torch.Tensor | None, elapsed: torch.Tensor
                        ) -> tuple[torch.Tensor, FilterInfo]:
         horizon = float(self.system.horizon)
@@ -502,11 +726,14 @@ class SafetyFilter:
             value = self.value_function.value(nxt.to(torch.float32), tau_next)
         fallback = ~feasible | ~self.passes(value)
         applied = proposal.clone()
-        rows, started, tau, backup_tau, new_elapsed = self._backup_plan(fallback, elapsed, t_left)
+        rows, started, tau, backup_tau, new_elapsed, restarted, expired = self._backup_plan(
+            fallback, elapsed, t_left, states)
         if rows.numel():
             # the barrier's gradient is the backup's where the backup's tau is the barrier's (a
-            # new avoid plan, tau = T; reach, tau = time left): only running plans need a query
-            fresh = started[rows] == 0.0 if avoid else torch.ones_like(rows, dtype=torch.bool)
+            # new or restarted avoid plan or an expired one, tau = T; reach, tau = time left):
+            # only running plans need a query
+            fresh = ((started[rows] == 0.0) | expired[rows] if avoid
+                     else torch.ones_like(rows, dtype=torch.bool))
             x_rows = states[rows].to(torch.float32)
             act = torch.empty((rows.numel(), a.shape[1]), dtype=torch.float32, device=a.device)
             if fresh.any():
@@ -517,4 +744,4 @@ class SafetyFilter:
         return applied, FilterInfo(active=moved | fallback, lookahead_value=value,
                                    backup_tau=backup_tau, agent_action=a, applied_action=applied,
                                    plan_elapsed=new_elapsed, fallback=fallback,
-                                   infeasible=~feasible)
+                                   infeasible=~feasible, restarted=restarted, expired=expired)

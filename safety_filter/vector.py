@@ -21,7 +21,7 @@ from safety_filter.filter import FilterInfo, SafetyFilter
 __all__ = ["VectorSafetyFilterWrapper", "run_first_episodes", "vector_pursuit_policy"]
 
 INFO_KEYS = ("filter_active", "filter_fallback", "agent_action", "applied_action",
-             "lookahead_value", "backup_tau")
+             "lookahead_value", "backup_tau", "filter_restarted", "filter_expired")
 
 
 def _check_vector_env(env: Any) -> Any:
@@ -55,10 +55,11 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         value_function, certificate, band: as for
             :class:`~safety_filter.wrapper.SafetyFilterWrapper`; a certificate of another model
             is refused.
-        margin, mode, gamma: see :class:`~safety_filter.filter.SafetyFilter` (``margin=None``,
-            the default, derives the margin from the system and the env's step;
-            ``self.margin_source`` says where it came from; ``mode="smooth"`` projects the
-            agent's action onto a barrier condition, ``gamma`` its rate).
+        margin, mode, gamma, hold: see :class:`~safety_filter.filter.SafetyFilter`
+            (``margin=None``, the default, derives the margin from the system and the env's
+            step; ``self.margin_source`` says where it came from; ``mode="smooth"`` replaces
+            the backup by the smallest passing correction where one exists, ``hold`` its agent
+            steps; ``mode="barrier"`` projects onto a barrier condition, ``gamma`` its rate).
 
     ``step(actions [N, m])`` returns the env's step with ``infos`` extended by arrays
     ``filter_active [N]`` (bool: the filter changed the action), ``filter_fallback [N]``
@@ -66,18 +67,23 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
     ``agent_action [N, m]`` and ``applied_action [N, m]`` (float32;
     ``applied_action`` is exactly what the env received), ``lookahead_value [N]`` and
     ``backup_tau [N]`` (float64, NaN where the single wrapper reports None / on autoreset steps),
-    each with its ``_``-prefixed mask. ``self.filter`` is the core; ``self.plan_elapsed`` the rows'
-    plans (NaN: none); ``interventions`` counts filtered row-steps, ``fallbacks`` the row-steps
-    that got the backup control.
+    ``filter_restarted [N]`` and ``filter_expired [N]`` (bool: the row's backup plan ran its
+    horizon and restarted from a certified state / its state was outside the certified set, no
+    guarantee; :mod:`safety_filter.filter`, "plan restart"), each with its ``_``-prefixed mask.
+    ``self.filter`` is the core; ``self.plan_elapsed`` the rows' plans (NaN: none);
+    ``interventions`` counts filtered row-steps, ``fallbacks`` the row-steps that got the backup
+    control, ``restarts`` the backup plans restarted from a certified state after running their
+    horizon, ``expired_steps`` the backup row-steps of plans that ran out outside the certified
+    set (no guarantee; :mod:`safety_filter.filter`, "plan restart").
     """
 
     def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
                  margin: float | None = None, band: Any = None, mode: str = "switch", *,
-                 gamma: float | None = None):
+                 gamma: float | None = None, hold: int | None = None):
         base = _check_vector_env(env)
         super().__init__(env)
         self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
-                                           gamma=gamma)
+                                           gamma=gamma, hold=hold)
         self.margin_source = self.filter.margin_source
         self.value_function = value_function
         self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta
@@ -91,6 +97,8 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         self._reset_done = False
         self.interventions = 0
         self.fallbacks = 0
+        self.restarts = 0
+        self.expired_steps = 0
         self.steps = 0
 
     def _time_left(self) -> np.ndarray:
@@ -119,6 +127,8 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         applied = agent.clone()
         active = np.zeros(n, dtype=bool)
         fallback = np.zeros(n, dtype=bool)
+        restarted = np.zeros(n, dtype=bool)
+        expired = np.zeros(n, dtype=bool)
         value = np.full(n, np.nan)
         backup_tau = np.full(n, np.nan)
         self.plan_elapsed[torch.as_tensor(np.flatnonzero(resetting), device=self.device)] = (
@@ -137,6 +147,8 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
             value[live] = info.lookahead_value.double().cpu().numpy()
             backup_tau[live] = info.backup_tau.cpu().numpy()
             self.plan_elapsed[idx] = info.plan_elapsed
+            restarted[live] = info.restarted.cpu().numpy()
+            expired[live] = info.expired.cpu().numpy()
         applied_np = applied.numpy()
         obs, reward, terminated, truncated, infos = self.env.step(applied_np)
         self._steps += 1
@@ -145,10 +157,13 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         self.steps += int(live.size)
         self.interventions += int(active.sum())
         self.fallbacks += int(fallback.sum())
+        self.restarts += int(restarted.sum())
+        self.expired_steps += int(expired.sum())
         infos = dict(infos)
         extra = {"filter_active": active, "filter_fallback": fallback, "agent_action": agent.numpy(),
                  "applied_action": applied_np.copy(), "lookahead_value": value,
-                 "backup_tau": backup_tau}
+                 "backup_tau": backup_tau, "filter_restarted": restarted,
+                 "filter_expired": expired}
         mask = np.ones(n, dtype=bool)
         for key, val in extra.items():
             infos[key] = val
@@ -179,7 +194,8 @@ def vector_pursuit_policy(vector_env: gym.vector.VectorEnv, gain: float = 3.0):
     return act
 
 
-def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> dict:
+def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
+                       options: dict | None = None, classify=None) -> dict:
     """Run every row of ``vector_env`` (reset with ``seed``: row ``i`` from ``seed + i``) to the end
     of its first episode under ``policy(obs [N, n]) -> [N, m]``. Returns counts over the ``N``
     episodes: ``failures`` (``cost > 0`` on some step), ``successes``, ``steps`` (env steps run),
@@ -190,16 +206,23 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> d
     ``mean_change_when_changed`` (``change_sum / interventions``); and per
     failed row (by row index): ``failed_rows``, ``failure_step`` (0-based), ``start_states``
     (``[k, n]`` list) and, behind a filter, ``backup_tau_at_failure`` (NaN: the agent's action
-    had passed; 0: the backup plan had run its full horizon)."""
+    had passed; 0: the backup plan had run its full horizon, before plans restarted; ``T`` with
+    ``filter_expired``). Behind a filter also ``restarts`` and ``expired_steps`` (row-steps within
+    first episodes whose plan restarted / ran past its horizon outside the certified set) and
+    ``expired_rows`` (episodes with such a step). ``options`` go to ``reset`` (e.g. ``{"state":
+    starts}``); ``classify(starts [N, n]) -> [N]`` bool (e.g. start in the certified set,
+    :func:`safety_filter.starts.in_certified_set`) adds ``starts_in`` (its count),
+    ``failures_in`` and ``failures_out`` (failures from starts it marks and from the others)."""
     n = vector_env.num_envs
-    obs, _ = vector_env.reset(seed=seed)
+    obs, _ = vector_env.reset(seed=seed, options=options)
     starts = np.asarray(vector_env.unwrapped.states)
     when = np.full(n, -1, dtype=np.int64)
     tau_at = np.full(n, np.nan)
     alive = np.ones(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     succeeded = np.zeros(n, dtype=bool)
-    interventions = steps = fallbacks = row_steps = 0
+    interventions = steps = fallbacks = row_steps = restarts = expired_steps = 0
+    expired_rows = np.zeros(n, dtype=bool)
     change_sum = 0.0
     while alive.any():
         actions = policy(obs)
@@ -218,13 +241,25 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int) -> d
             agent = np.clip(np.asarray(info["agent_action"], dtype=np.float64), -1.0, 1.0)
             diff = np.asarray(info["applied_action"], dtype=np.float64) - agent
             change_sum += float(np.linalg.norm(diff, axis=-1)[alive].sum())
+        if "filter_expired" in info:
+            restarts += int((alive & info["filter_restarted"]).sum())
+            expired_steps += int((alive & info["filter_expired"]).sum())
+            expired_rows |= alive & info["filter_expired"]
         alive &= ~(np.asarray(term) | np.asarray(trunc))
     rows = np.flatnonzero(failed)
-    return {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
-            "steps": steps, "interventions": interventions, "fallbacks": fallbacks,
-            "row_steps": row_steps, "change_sum": change_sum,
-            "mean_change": change_sum / row_steps if row_steps else 0.0,
-            "mean_change_when_changed": change_sum / interventions if interventions else 0.0,
-            "failed_rows": rows.tolist(),
-            "failure_step": when[rows].tolist(), "start_states": starts[rows].tolist(),
-            "backup_tau_at_failure": tau_at[rows].tolist()}
+    out = {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
+           "steps": steps, "interventions": interventions, "fallbacks": fallbacks,
+           "restarts": restarts, "expired_steps": expired_steps,
+           "expired_rows": int(expired_rows.sum()),
+           "row_steps": row_steps, "change_sum": change_sum,
+           "mean_change": change_sum / row_steps if row_steps else 0.0,
+           "mean_change_when_changed": change_sum / interventions if interventions else 0.0,
+           "failed_rows": rows.tolist(),
+           "failure_step": when[rows].tolist(), "start_states": starts[rows].tolist(),
+           "backup_tau_at_failure": tau_at[rows].tolist()}
+    if classify is not None:
+        inside = np.asarray(classify(starts), dtype=bool)
+        out.update(starts_in=int(inside.sum()), failures_in=int((failed & inside).sum()),
+                   failures_out=int((failed & ~inside).sum()),
+                   failed_start_in=inside[rows].tolist())
+    return out

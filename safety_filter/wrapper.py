@@ -20,9 +20,13 @@ short for the tube to converge (``dV/dtau != 0`` at ``T``), ``S`` is not invaria
 stationary policy; for the shipped 9-D model it leads a state of ``S`` into a collision in 0.9 s
 that the time-varying policy avoids (``tests/test_safety_filter_wrapper.py``). What the filter
 then guarantees (with the certificate's probability, up to the env's step being coarser than the
-verification's) is that no collision happens within ``T`` of the last state that passed the check;
-if a plan runs its full horizon without the agent's action passing, ``tau`` stays at 0 (the
-policy of ``l`` itself) and ``info["backup_tau"] == 0`` reports that the guarantee has expired.
+verification's) is that no collision happens within ``T`` of the last state that passed the check.
+If a plan runs its full horizon without the agent's action passing, its guarantee has expired:
+when the current state lies in the certified set (``V(x, T) > delta``) the plan restarts from it
+(``tau = T`` again, a fresh guarantee from a state the certificate covers); when it does not, the
+filter applies ``u*(x, grad V(x, T))`` (a best effort with no guarantee; ``self.expired_steps``
+counts those steps, :class:`~safety_filter.filter.FilterInfo` ``expired`` marks them) and repeats
+the restart check on every step (:mod:`safety_filter.filter`, "plan restart").
 
 The margin absorbs the look-ahead's discretisation. ``info`` gains ``filter_active`` (bool),
 ``agent_action`` (the agent's action as given, float32 ``[m]``), ``applied_action`` (float32
@@ -67,7 +71,7 @@ class SafetyFilterWrapper(gym.Wrapper):
             band that showed at most ``k`` failures in ``N_b`` samples.
         filter_kwargs: further options of the core,
             :meth:`SafetyFilter.for_env <safety_filter.filter.SafetyFilter.for_env>` (``mode``,
-            ``gamma``, ``margin_samples``, ...), passed through unchanged.
+            ``hold``, ``gamma``, ``margin_samples``, ...), passed through unchanged.
 
         float_path: in ``"switch"`` mode, run the look-ahead on Python floats (the env's own
             integrator) instead of the core's tensors: the same decisions, values and actions
@@ -80,7 +84,9 @@ class SafetyFilterWrapper(gym.Wrapper):
     filters one row (``B = 1``; the env's float64 state, its ``time_to_go``, the running plan's
     elapsed time) and sends the row's applied action to the env. Modes other than ``"switch"``
     run every step through the core. ``info`` also has ``filter_fallback`` (the backup control
-    was applied: ``filter_active`` itself in switch mode; :class:`~safety_filter.filter.FilterInfo`).
+    was applied: ``filter_active`` itself in switch mode; :class:`~safety_filter.filter.FilterInfo`),
+    ``filter_restarted`` and ``filter_expired`` (the backup plan ran its horizon and restarted
+    from a certified state / the state was outside the certified set: no guarantee this step).
 
     What the filter guarantees with a band certificate (each statement with probability
     ``1 - beta``, jointly ``1 - 2 beta``; by volume; for the certificate's rollouts): at most
@@ -110,6 +116,8 @@ class SafetyFilterWrapper(gym.Wrapper):
         self.system = base.system
         self.interventions = 0
         self.steps = 0
+        self.restarts = 0  # backup plans restarted from a certified state after running out
+        self.expired_steps = 0  # backup steps of a plan that ran out outside the certified set
         self._backup_elapsed: float | None = None  # time into the current backup plan (avoid)
         self.float_path = bool(float_path)
 
@@ -118,7 +126,10 @@ class SafetyFilterWrapper(gym.Wrapper):
         """``tau`` of the safe control now: the backup plan's time left (avoid), the task's (reach)."""
         horizon = float(self.system.horizon)
         if self.system.mode == "avoid":
-            return max(horizon - (self._backup_elapsed or 0.0), 0.0)
+            elapsed = self._backup_elapsed or 0.0
+            if self.filter.plan_expired(elapsed):  # ran its horizon outside the certified set
+                return horizon
+            return max(horizon - elapsed, 0.0)
         return min(max(float(self.env.unwrapped.time_to_go), 0.0), horizon)
 
     def safe_action(self, state: np.ndarray | None = None, tau: float | None = None) -> np.ndarray:
@@ -175,10 +186,14 @@ class SafetyFilterWrapper(gym.Wrapper):
             torch.tensor([float(base.time_to_go)], dtype=torch.float64),
             torch.tensor([float("nan") if self._backup_elapsed is None else self._backup_elapsed],
                          dtype=torch.float64))
+        self.restarts += int(finfo.restarted[0])
+        self.expired_steps += int(finfo.expired[0])
         new_elapsed = float(finfo.plan_elapsed[0])
         self._backup_elapsed = None if np.isnan(new_elapsed) else new_elapsed
         tau = float(finfo.backup_tau[0])
-        extra = {"filter_fallback": bool(finfo.fallback[0])}
+        extra = {"filter_fallback": bool(finfo.fallback[0]),
+                 "filter_restarted": bool(finfo.restarted[0]),
+                 "filter_expired": bool(finfo.expired[0])}
         return (applied_t[0].numpy(), bool(finfo.active[0]), float(finfo.lookahead_value[0]),
                 None if np.isnan(tau) else tau, extra)
 
@@ -203,12 +218,24 @@ class SafetyFilterWrapper(gym.Wrapper):
                                                     tau_next)[0])
         passes = (value > core.delta + core.margin if self.system.mode == "avoid"
                   else value < core.delta - core.margin)
+        extra = {"filter_fallback": not passes, "filter_restarted": False,
+                 "filter_expired": False}
         if passes:
             self._backup_elapsed = None
-            return agent, False, value, None, {"filter_fallback": False}
+            return agent, False, value, None, extra
         if self._backup_elapsed is None:
             self._backup_elapsed = 0.0  # a new plan from the last state that passed
+        elif self.system.mode == "avoid" and core.plan_expired(self._backup_elapsed):
+            # the plan ran its horizon: restart from a certified state, else tau = T (_backup_tau)
+            if bool(core.certified(torch.as_tensor(
+                    np.asarray(base.state, dtype=np.float64)[None]))[0]):
+                self._backup_elapsed = 0.0
+                self.restarts += 1
+                extra["filter_restarted"] = True
+            else:
+                self.expired_steps += 1
+                extra["filter_expired"] = True
         tau = self._backup_tau()
         applied = self.safe_action(tau=tau)
         self._backup_elapsed += core.dt
-        return applied, True, value, tau, {"filter_fallback": True}
+        return applied, True, value, tau, extra

@@ -187,7 +187,8 @@ def test_avoid_filter_runs_the_verified_time_varying_backup_plan():
         system, lambda x, tau: x[:, 0] * torch.cos(tau) + x[:, 1] * torch.sin(tau) + 50.0,
         name="rotating")
     dt, T = env.task.dt, system.horizon
-    # level 100: no action ever passes, so the plan runs to its end and then stays at tau = 0
+    # level 100: no action ever passes and no state is certified (V(x, T) is about 50), so the
+    # plan runs to its end, then applies tau = T (expired, no restart) on every later step
     filtered = SafetyFilterWrapper(env, vf, 100.0)
     filtered.reset(seed=0)
     taus = []
@@ -202,14 +203,62 @@ def test_avoid_filter_runs_the_verified_time_varying_backup_plan():
         np.testing.assert_allclose(moved, [math.cos(tau), math.sin(tau)], atol=1e-5)
         if term or trunc:
             break
-    expect = [max(T - k * dt, 0.0) for k in range(len(taus))]
+    n_plan = round(T / dt)
+    expect = [T - k * dt if k < n_plan else T for k in range(len(taus))]
+    assert len(taus) > n_plan + 2
     np.testing.assert_allclose(taus, expect, atol=1e-9)
-    assert taus[-1] == 0.0  # a plan that ran its whole horizon reports the expired guarantee
+    assert filtered.restarts == 0 and filtered.expired_steps == len(taus) - n_plan
     # level -100: every action passes and no plan is ever started
     filtered = SafetyFilterWrapper(env, vf, -100.0)
     filtered.reset(seed=0)
     _, _, _, _, info = filtered.step(np.zeros(2, dtype=np.float32))
     assert not info["filter_active"] and info["backup_tau"] is None
+
+
+@pytest.mark.parametrize("float_path", [True, False])
+def test_expired_backup_plan_restarts_from_a_certified_state(float_path):
+    """A plan that ran its horizon restarts (tau = T again) when the current state lies in the
+    certified set ``V(x, T) > delta``; outside it, tau stays at T and the check repeats each step
+    until the state is certified again. The same on the float path and through the core."""
+    from hj_envs.value import AnalyticValueFunction
+    from safety_filter.filter import SafetyFilter
+
+    env, system = avoid_env()
+    dt, T = env.task.dt, system.horizon
+    n_plan = round(T / dt)
+    # gradient (cos 2 pi tau, sin 2 pi tau): each plan drives the car once round a small circle
+    vf = AnalyticValueFunction(
+        system, lambda x, tau: (x[:, 0] * torch.cos(2 * math.pi * tau)
+                                + x[:, 1] * torch.sin(2 * math.pi * tau) + 50.0),
+        name="circling")
+    # level 45, margin 20: no action passes (V is about 50 < 65), every state is certified (> 45)
+    filtered = SafetyFilterWrapper(env, vf, 45.0, margin=20.0, float_path=float_path)
+    filtered.reset(seed=0, options={"state": np.array([-0.5, 0.5])})  # the circle stays inside
+    taus = []
+    for _ in range(2 * n_plan + 3):
+        _, _, term, trunc, info = filtered.step(np.zeros(2, dtype=np.float32))
+        assert info["filter_active"] and not term and not trunc
+        taus.append(info["backup_tau"])
+    expect = [T - (k % n_plan) * dt for k in range(len(taus))]
+    np.testing.assert_allclose(taus, expect, atol=1e-9)
+    assert taus[n_plan] == T and taus[2 * n_plan] == T
+    assert filtered.restarts == 2 and filtered.expired_steps == 0
+    # the core on given rows: an expired plan (s = T) from a certified state restarts, from an
+    # uncertified one it runs tau = T and keeps its elapsed time; a running plan is untouched
+    core = SafetyFilter(vf, 45.0, margin=20.0, dt=dt)
+    x = torch.tensor([[0.0, 0.0], [-20.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
+    a = torch.zeros(3, 2)
+    elapsed = torch.tensor([T, T, 0.5], dtype=torch.float64)
+    _, info = core.filter(x, a, None, elapsed)
+    assert info.active.all()
+    assert info.restarted.tolist() == [True, False, False]
+    assert info.expired.tolist() == [False, True, False]
+    assert info.backup_tau.tolist() == pytest.approx([T, T, T - 0.5])
+    assert info.plan_elapsed.tolist() == pytest.approx([dt, T + dt, 0.5 + dt])
+    assert bool(core.plan_expired(T)) and not bool(core.plan_expired(T - dt))
+    # the expired, uncertified row comes back into the set: it restarts on that step
+    _, info = core.filter(x[:1], a[:1], None, torch.tensor([T + 7 * dt], dtype=torch.float64))
+    assert info.restarted.tolist() == [True] and info.plan_elapsed.tolist() == pytest.approx([dt])
 
 
 def test_backup_plan_saves_a_state_the_stationary_policy_loses(monkeypatch):

@@ -1,5 +1,5 @@
-"""Issue 9 (RL scale): the core's smooth mode, the exact half-space-and-box projection, the derived
-default margin and the safe-RL step adapters."""
+"""Issue 9 (RL scale): the core's smooth and barrier modes, the exact half-space-and-box
+projection, the derived default margin and the safe-RL step adapters."""
 
 from __future__ import annotations
 
@@ -77,35 +77,99 @@ def test_projection_bad_input():
 
 
 # ---------------------------------------------------------------------- smooth mode
+def _band_states(vf, n=512, seed=0, lo=0.03, hi=0.4, pool=4096):
+    """Dubins3D states near the boundary (``lo < V(x, T) < hi``, from ``pool`` uniform draws)
+    and seeded actions."""
+    rng = np.random.default_rng(seed)
+    x = torch.tensor(rng.uniform([-1, -1, -np.pi], [1, 1, np.pi], (pool, 3)))
+    with torch.no_grad():
+        v = vf.value(x.float(), vf.system.horizon)
+    x = x[(v > lo) & (v < hi)][:n]
+    a = torch.tensor(rng.uniform(-1, 1, (x.shape[0], 1)), dtype=torch.float32)
+    return x, a
+
+
+@pytest.mark.parametrize("plans, hold", [(False, 0), (True, 0), (False, 3), (True, 3)])
+def test_smooth_changes_only_where_switch_does_and_never_more(avoid_model, plans, hold):
+    """Smooth mode's guarantees, on the same states, actions and plans as switch mode: it changes
+    exactly the rows switch mode changes (the same pass test on the agent's action), by no more
+    than switch mode (``||applied - agent||``, row by row); a row it corrects passes the look-ahead
+    check (and drops its plan, as a passing action does); a row it does not correct gets switch
+    mode's backup action bit for bit, with switch mode's plan."""
+    vf, cert = avoid_model
+    venv = _venv(1)
+    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", hold=hold)
+    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
+    assert smooth.hold == hold and switch.hold is None
+    assert SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth").hold == 3
+    x, a = _band_states(vf, lo=0.0, hi=0.05, pool=16384)
+    rng = np.random.default_rng(1)
+    elapsed = None
+    if plans:  # running plans, some past their horizon
+        elapsed = torch.tensor(np.where(rng.random(x.shape[0]) < 0.5, np.nan,
+                                        rng.uniform(0, 1.3, x.shape[0])))
+    sm, info = smooth.filter(x, a, None, elapsed)
+    sw, sw_info = switch.filter(x, a, None, elapsed)
+    assert torch.equal(info.active, sw_info.active) and int(info.active.sum()) > 20
+    keep = ~info.active
+    assert torch.equal(sm[keep], a[keep]) and torch.equal(sw[keep], a[keep])
+    a0 = a.double().clamp(-1, 1)
+    d_sm, d_sw = (sm.double() - a0).norm(dim=-1), (sw.double() - a0).norm(dim=-1)
+    assert bool((d_sm <= d_sw).all())
+    corrected = info.active & ~info.fallback
+    assert int(corrected.sum()) > (5 if hold == 0 else 0)
+    assert bool((d_sm[corrected] < d_sw[corrected]).any())
+    with torch.no_grad():
+        v = vf.value(smooth.lookahead(x, smooth.control_of(sm)).float(), vf.system.horizon)
+    assert bool(smooth.passes(v[corrected]).all())
+    assert torch.equal(info.lookahead_value[corrected], v[corrected])
+    assert bool(torch.isnan(info.plan_elapsed[corrected]).all())
+    fb = info.fallback
+    assert torch.equal(sm[fb], sw[fb])
+    assert torch.equal(info.plan_elapsed[fb], sw_info.plan_elapsed[fb])
+    assert torch.equal(info.backup_tau[fb], sw_info.backup_tau[fb])
+
+
 def test_smooth_mode_on_the_demo_agent(avoid_model):
-    """256 greedy Dubins3D episodes at the derived margin: no collision in either mode; the smooth
-    mode changes actions by less per changed step than switching does."""
+    """256 greedy Dubins3D episodes at margin 0.02: no collision in either mode; smooth mode
+    corrects some steps instead of running the backup, and its total change is no larger."""
     vf, cert = avoid_model
     out = {}
     for mode in ("switch", "smooth"):
-        env = VectorSafetyFilterWrapper(_venv(256), vf, cert, mode=mode)
+        env = VectorSafetyFilterWrapper(_venv(256), vf, cert, margin=0.02, mode=mode)
         out[mode] = run_first_episodes(env, vector_pursuit_policy(env), seed=0)
     sw, sm = out["switch"], out["smooth"]
+    assert sw["failures"] == 0 and sm["failures"] == 0, (sw["failures"], sm["failures"])
+    assert sw["fallbacks"] == sw["interventions"] > 0
+    assert 0 < sm["fallbacks"] < sm["interventions"]  # corrections as well as fallbacks
+    assert sm["change_sum"] <= sw["change_sum"], (sm, sw)
+    assert sm["mean_change_when_changed"] < sw["mean_change_when_changed"], (sm, sw)
+
+
+def test_barrier_mode_on_the_demo_agent(avoid_model):
+    """256 greedy Dubins3D episodes at the derived margin: no collision behind the barrier mode;
+    it changes actions by less per changed step than switching does."""
+    vf, cert = avoid_model
+    out = {}
+    for mode in ("switch", "barrier"):
+        env = VectorSafetyFilterWrapper(_venv(256), vf, cert, mode=mode)
+        out[mode] = run_first_episodes(env, vector_pursuit_policy(env), seed=0)
+    sw, sm = out["switch"], out["barrier"]
     assert sw["failures"] == 0 and sm["failures"] == 0, (sw["failures"], sm["failures"])
     assert sw["fallbacks"] == sw["interventions"] > 0
     assert 0 < sm["fallbacks"] < sm["interventions"]  # projections as well as fallbacks
     assert sm["mean_change_when_changed"] < 0.9 * sw["mean_change_when_changed"], (sm, sw)
 
 
-def test_smooth_applied_action_meets_the_barrier(avoid_model):
+def test_barrier_applied_action_meets_the_barrier(avoid_model):
     """On states of a band near the boundary: rows that were projected meet ``w . a >= b`` (the
     barrier condition), unchanged rows keep the agent's exact action, infeasible rows and rows
     whose projection failed the look-ahead got the switching backup's action."""
     vf, cert = avoid_model
     venv = _venv(1)
-    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", gamma=10.0)
+    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="barrier", gamma=10.0)
     switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
-    rng = np.random.default_rng(0)
-    x = torch.tensor(rng.uniform([-1, -1, -np.pi], [1, 1, np.pi], (4096, 3)))
-    with torch.no_grad():
-        v = vf.value(x.float(), vf.system.horizon)
-    x = x[(v > 0.03) & (v < 0.4)][:512]
-    a = torch.tensor(rng.uniform(-1, 1, (x.shape[0], 1)), dtype=torch.float32)
+    x, a = _band_states(vf)
     applied, info = smooth.filter(x, a)
     w, b, _, _ = smooth.barrier_halfspace(x, vf.system.horizon)
     moved = info.active & ~info.fallback
@@ -120,10 +184,11 @@ def test_smooth_applied_action_meets_the_barrier(avoid_model):
     assert bool(torch.isnan(info.plan_elapsed[~info.fallback]).all())
 
 
-def test_smooth_reach_runs_and_keeps_passing_actions():
+@pytest.mark.parametrize("mode", ["smooth", "barrier"])
+def test_smooth_reach_runs_and_keeps_passing_actions(mode):
     vf, cert = load_verified("dubins3d-reach")
     env = VectorSafetyFilterWrapper(_venv(64, "hj_envs/Dubins3DReach-v0"), vf, cert, margin=0.0,
-                                    mode="smooth")
+                                    mode=mode)
     env.reset(seed=0)
     rng = np.random.default_rng(1)
     changed = 0
@@ -139,13 +204,21 @@ def test_smooth_reach_runs_and_keeps_passing_actions():
 
 def test_smooth_and_gamma_errors(avoid_model):
     vf, cert = avoid_model
-    with pytest.raises(ValueError, match="gamma applies to mode='smooth' only"):
+    with pytest.raises(ValueError, match="gamma applies to mode='barrier' only"):
         SafetyFilter(vf, cert, 0.0, dt=0.05, gamma=1.0)
+    with pytest.raises(ValueError, match="gamma applies to mode='barrier' only"):
+        SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, gamma=1.0)
     for bad in (0.0, -1.0, float("inf")):
         with pytest.raises(ValueError, match="gamma must be finite and > 0"):
-            SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, gamma=bad)
-    f = SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05)
+            SafetyFilter(vf, cert, 0.0, "barrier", dt=0.05, gamma=bad)
+    f = SafetyFilter(vf, cert, 0.0, "barrier", dt=0.05)
     assert f.gamma == pytest.approx(0.25 / 0.05)
+    with pytest.raises(ValueError, match="hold applies to mode='smooth' only"):
+        SafetyFilter(vf, cert, 0.0, "barrier", dt=0.05, hold=2)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="hold must be an integer >= 0"):
+            SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, hold=bad)
+    assert SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, hold=0).hold == 0
 
 
 # ---------------------------------------------------------------------- default margin
@@ -219,7 +292,7 @@ def test_reach_dtau_exact_and_finite_difference_agree():
     difference used for bare value functions give the same half-space up to the difference's
     error (``b`` within 0.05 where its median size is several units), and the term matters."""
     vf, cert = load_verified("dubins3d-reach")
-    f = SafetyFilter(vf, cert, 0.0, "smooth", dt=0.02)
+    f = SafetyFilter(vf, cert, 0.0, "barrier", dt=0.02)
     gen = torch.Generator().manual_seed(0)
     x = vf.system.sample_domain(2000, generator=gen).double()
     tau = torch.rand(2000, generator=gen).double() * vf.system.horizon
