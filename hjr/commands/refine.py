@@ -159,7 +159,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--validate", type=int, default=0, metavar="N",
                    help="validate the final certificate on N fresh samples")
     p.add_argument("--dt", type=float, default=0.0025, help="rollout step (0.0025)")
-    p.add_argument("--integrator", default="euler", choices=("euler", "rk4"))
+    p.add_argument("--integrator", default="euler", choices=("euler", "rk4"),
+                   help="rollout integrator (default euler)")
     p.add_argument("--domain-exit", default="reach-fails", choices=("reach-fails", "ignore"),
                    help="what a reach rollout leaving the domain means (see hjr verify)")
     p.add_argument("--seed", type=int, default=0, help="run seed")
