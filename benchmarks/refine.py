@@ -3,8 +3,9 @@
 For each system it refines a starting model with :func:`training.refine` and the scenario
 evaluator (:func:`safety_filter.refinement.scenario_evaluator`: per round a pilot-method
 verification at ``epsilon = 1e-3, beta = 1e-6``, probe rollouts, and a validation of the round's
-certified set on ``--validate`` fresh states), then verifies the best model at the paper's setting
-(``epsilon = 1e-3, beta = 1e-16``). Starting models: the shipped ``dubins3d-avoid``,
+certified set on ``--validate`` fresh states), then verifies the best round and round 0 at the
+paper's setting (``epsilon = 1e-3, beta = 1e-16``) and keeps the larger certified set
+(:func:`safety_filter.refinement.certify_final`). Starting models: the shipped ``dubins3d-avoid``,
 ``multi-vehicle-collision`` and ``rocket-landing``, and the paper's published poor Dubins3D avoid
 network (``poor``, from ``../shared/reference/``). Run directories live in ``--runs`` (default
 ``runs/bench-refine/<system>``) and are resumed, so the benchmark can be run in pieces
@@ -34,8 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from hj_envs.cpu import set_threads  # noqa: E402
 from safety_filter.certificate import write_json_atomic  # noqa: E402
-from safety_filter.refinement import scenario_evaluator  # noqa: E402
-from safety_filter.verify import verify  # noqa: E402
+from safety_filter.refinement import certify_final, scenario_evaluator  # noqa: E402
 from training.refinement import RefineConfig, refine  # noqa: E402
 
 REFERENCE = (ROOT / ".." / "shared" / "reference" / "deepreach-verification").resolve()
@@ -49,6 +49,10 @@ SETTINGS = {
     "multi-vehicle-collision": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5,
                                                 patience=3),
                                     probes=10000),
+    # a variant: stronger rollout supervision, more focus points, more probes, lower rate
+    "multi-vehicle-collision:strong": dict(config=dict(rounds=8, steps_per_round=400, lr=1e-4,
+                                                       supervision_weight=5.0, focus_points=4000,
+                                                       patience=3), probes=20000),
     "dubins3d-avoid": dict(config=dict(rounds=6, steps_per_round=300, patience=2), probes=10000),
     "poor": dict(config=dict(rounds=8, steps_per_round=200, points=2000, focus_points=500,
                              band_points=500, supervision_points=1000, patience=3),
@@ -57,6 +61,7 @@ SETTINGS = {
 
 
 def load_start(name: str):
+    name = name.split(":")[0]  # "model:variant" starts from the model
     if name == "poor":
         from training import import_reference
 
@@ -96,14 +101,15 @@ def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, thr
               "session_wall_s": time.perf_counter() - t0}
     if not res.stopped.startswith("paused"):
         t1 = time.perf_counter()
-        final = verify(res.value_function, 1e-3, 1e-16, 0, progress=False)
-        x = res.value_function.system.sample_domain(200_000, torch.Generator().manual_seed(11))
+        vf, final, chosen, volumes = certify_final(res, 1e-3, 1e-16, 0)
+        x = vf.system.sample_domain(200_000, torch.Generator().manual_seed(11))
         with torch.no_grad():
-            v = res.value_function.value(x, torch.full((x.shape[0],), res.value_function.system.horizon))
-        inside = v > final.delta if final.mode == "avoid" else v < final.delta
+            v = vf.value(x, torch.full((x.shape[0],), vf.system.horizon))
         learned = v > 0 if final.mode == "avoid" else v < 0
         record["paper_setting"] = {"delta": final.delta, "certified": final.certified,
-                                   "certified_volume": float(inside.float().mean()),
+                                   "round": chosen, "certified_volume": volumes[chosen],
+                                   "certified_volume_by_round": {str(k): w for k, w in
+                                                                 volumes.items()},
                                    "learned_volume": float(learned.float().mean()),
                                    "seconds": time.perf_counter() - t1}
     return record
@@ -135,6 +141,7 @@ def plot(results: dict) -> None:
 def _round_figure(name: str, vf, delta: float, title: str):
     from hj_envs import plotting
 
+    name = name.split(":")[0]
     if name == "rocket-landing":
         return plotting.plot_rocket_slices(vf, delta, n_trajectories=3, resolution=121,
                                            title=title)
@@ -174,7 +181,7 @@ def round_figures(results: dict, runs: Path) -> None:
             fig = _round_figure(name, vf, h["delta"] if h["certified_volume"] > 0 else None,
                                 f"{name}, round {r} ({label}learned {h['learned_volume']:.3f}, "
                                 f"certified {h['certified_volume']:.3f} of the domain)")
-            tmp = FIGURE.parent / f".refine-{name}-{r}.png"
+            tmp = FIGURE.parent / f".refine-{name.replace(':', '-')}-{r}.png"
             fig.savefig(tmp, dpi=90)
             plt.close(fig)
             images.append(mpimg.imread(tmp))
@@ -191,7 +198,7 @@ def round_figures(results: dict, runs: Path) -> None:
             ax.imshow(im)
             ax.axis("off")
             y -= frac
-        fig.savefig(FIGURE.parent / f"refine-{name}-rounds.png", dpi=90)
+        fig.savefig(FIGURE.parent / f"refine-{name.replace(':', '-')}-rounds.png", dpi=90)
         plt.close(fig)
 
 

@@ -178,3 +178,37 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
             supervision_cost=tc.cost, info=info)
 
     return evaluate
+
+
+def certify_final(refined, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0,
+                  rollout_config: RolloutConfig | None = None, volume_samples: int = 200_000,
+                  progress: bool = False):
+    """Certify a refinement run's result at the requested setting, never worse than its start.
+
+    The loop picks its best round by a reduced-setting verification, which is noisy; so the best
+    round *and* round 0 (the input model) are verified at ``(epsilon, beta)`` and the one with the
+    larger certified volume (``volume_samples`` domain states, the same for both) is returned:
+    ``(value function, VerificationResult, round, {round: volume})``. ``refined`` is a
+    :class:`training.refinement.RefineResult` whose run kept ``rounds/`` (``keep_rounds``).
+    """
+    from safety_filter.verify import verify
+    from training.io import load_value_function
+
+    best = refined.value_function
+    system = best.system
+    rounds = [refined.best_round] if refined.best_round == 0 else [refined.best_round, 0]
+    g = torch.Generator().manual_seed(derive_seed(seed, 11))
+    x = system.sample_domain(volume_samples, g)
+    chosen = None
+    volumes = {}
+    for r in rounds:
+        path = refined.out_dir / "rounds" / f"round-{r:03d}"
+        vf = best if r == refined.best_round else load_value_function(path, system=system)
+        res = verify(vf, epsilon, beta, seed, rollout_config=rollout_config, progress=progress)
+        with torch.no_grad():
+            v = _values(vf, x, float(system.horizon))
+        vol = float(level_mask(v, res.delta, system.mode).float().mean()) if res.certified else 0.0
+        volumes[r] = vol
+        if chosen is None or vol > volumes[chosen[2]]:
+            chosen = (vf, res, r)
+    return (*chosen, volumes)

@@ -156,7 +156,10 @@ def test_hjr_refine_pauses_resumes_and_certifies(tmp_path, capsys):
     code = main(args + ["--resume"])
     out = capsys.readouterr().out
     assert "round  learned  certified" in out and "certificate of" in out
-    best = load_value_function(tmp_path / "run" / "best")
-    cert = read_certificate(tmp_path / "run" / "certificate.json", best)  # bound to the best model
+    final = load_value_function(tmp_path / "run" / "final")
+    cert = read_certificate(tmp_path / "run" / "certificate.json", final)  # bound to that model
     assert code == (0 if cert["converged"] else 1)
-    assert cert["extra"]["refinement"]["rounds"] == 3
+    info = cert["extra"]["refinement"]
+    assert info["rounds"] == 3 and info["certified_round"] in (0, info["best_round"])
+    vols = info["certified_volumes"]
+    assert vols[str(info["certified_round"])] == max(vols.values())  # never worse than the input

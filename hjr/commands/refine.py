@@ -9,10 +9,12 @@ Each round verifies the current model at the reduced setting (``--round-epsilon`
 collocation points around the failing states and in the band between the verified level and the
 learned one, plus the rollout supervision loss (:mod:`training.refinement`). The best model by
 certified volume is kept in ``DIR/best``; when the loop stops (no growth for ``--patience``
-rounds, or ``--rounds`` done) the best model is verified at ``--epsilon``/``--beta`` and the
-certificate written to ``DIR/certificate.json``. ``--max-rounds R`` pauses after round ``R``
-(a checkpoint stays; ``--resume`` continues), so a long run fits into pieces; Ctrl-C loses at most
-the round in progress.
+rounds, or ``--rounds`` done) the best round and the input model are verified at
+``--epsilon``/``--beta`` (the per-round choice is made at the reduced setting, which is noisy), the
+one with the larger certified volume is written to ``DIR/final`` and its certificate to
+``DIR/certificate.json``: the result is never worse than the input at the requested setting.
+``--max-rounds R`` pauses after round ``R`` (a checkpoint stays; ``--resume`` continues), so a
+long run fits into pieces; Ctrl-C loses at most the round in progress.
 """
 
 from __future__ import annotations
@@ -93,22 +95,28 @@ def _cmd_refine(args: argparse.Namespace) -> int:
 
 def _certify(args: argparse.Namespace, res, rollout, key) -> int:
     from safety_filter.certificate import write_certificate
+    from safety_filter.refinement import certify_final
     from safety_filter.validate import validate
-    from safety_filter.verify import verify
+    from training.io import save_value_function
 
-    vf = res.value_function
-    result = verify(vf, args.epsilon, args.beta, args.seed, rollout_config=rollout,
-                    progress=not args.quiet)
+    vf, result, chosen, volumes = certify_final(res, args.epsilon, args.beta, args.seed,
+                                                rollout_config=rollout, progress=not args.quiet)
     result.extra["refinement"] = {"best_round": res.best_round, "stopped": res.stopped,
-                                  "rounds": len(res.history)}
+                                  "rounds": len(res.history), "certified_round": chosen,
+                                  "certified_volumes": {str(k): v for k, v in volumes.items()}}
     print(result.summary())
+    print("certified volume at the final setting by round: " +
+          ", ".join(f"round {k}: {v:.4f}" for k, v in volumes.items()) +
+          f"; certifying round {chosen}")
+    model_dir = Path(args.out) / "final"
+    save_value_function(vf, model_dir, metadata={"refine": {"certified_round": chosen}})
     if args.validate and result.certified:
         report = validate(vf, result, args.validate, args.seed, progress=not args.quiet)
         result.extra["validation"] = report.to_dict()
         print(report.summary())
     cert = Path(args.out) / "certificate.json"
     write_certificate(result, cert, private_key=key)
-    print(f"certificate of {Path(args.out) / 'best' / 'model.json'} written to {cert}"
+    print(f"certificate of {model_dir / 'model.json'} written to {cert}"
           f"{' (signed)' if key is not None else ''}")
     if args.json:
         print(json.dumps(res.history, indent=1))
