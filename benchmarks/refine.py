@@ -44,7 +44,7 @@ FIGURE = ROOT / "docs" / "figures" / "refine-certified-vs-wall.png"
 
 #: per system: the refinement config and the evaluator's probes
 SETTINGS = {
-    "rocket-landing": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5, patience=3),
+    "rocket-landing": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5, patience=8),
                            probes=10000),
     "multi-vehicle-collision": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5,
                                                 patience=3),

@@ -328,7 +328,8 @@ def refine(
             finished round), ``best/`` (the best model so far), ``pool.safetensors``.
         config: :class:`RefineConfig`.
         resume: continue the run in ``out_dir`` (its config must match but for
-            :attr:`RefineConfig.NON_SEMANTIC`); without it an existing run is an error.
+            :attr:`RefineConfig.NON_SEMANTIC`); without it an existing run is an error. A run
+            that stopped goes on when resumed with a larger ``patience`` or more ``rounds``.
         max_rounds: stop after this many training rounds in all (a checkpoint stays), e.g. to
             split a long run into pieces; ``None``: ``config.rounds``.
 
@@ -372,6 +373,8 @@ def refine(
     limit = config.rounds if max_rounds is None else min(config.rounds, int(max_rounds))
     # rounds without growth since the best one (the round about to be evaluated is counted there)
     stall = sum(1 for h in history if best["round"] < h["round"] < start)
+    if stopped is not None and stall + 1 < config.patience and start < config.rounds:
+        stopped = None  # resumed with a larger patience or more rounds: the run goes on
     bar_ctx = contextlib.nullcontext(None)
     if config.progress:
         from tqdm.auto import tqdm
