@@ -49,11 +49,23 @@ SETTINGS = {
     "multi-vehicle-collision": dict(config=dict(rounds=12, steps_per_round=500, lr_decay=0.5,
                                                 patience=3),
                                     probes=10000),
+    # the rocket continued from round 3 of the run above (whose rate had decayed 8x), steadier rate
+    "rocket-landing:cont": dict(config=dict(rounds=10, steps_per_round=500, lr=1e-4,
+                                            lr_decay=0.85, patience=8), probes=10000,
+                                start=ROOT / "runs" / "bench-refine" / "rocket-landing" /
+                                "rounds" / "round-003"),
     # a variant: stronger rollout supervision, more focus points, more probes, lower rate
     "multi-vehicle-collision:strong": dict(config=dict(rounds=8, steps_per_round=400, lr=1e-4,
                                                        supervision_weight=5.0, focus_points=4000,
                                                        patience=3), probes=20000),
-    "dubins3d-avoid": dict(config=dict(rounds=6, steps_per_round=300, patience=2), probes=10000),
+    # class-balanced rollout loss: failed rollouts weigh as much as the (many) sound bounds
+    "multi-vehicle-collision:balanced": dict(config=dict(rounds=8, steps_per_round=400, lr=5e-5,
+                                                         supervision_weight=0.2,
+                                                         failure_weight=5.0, focus_points=4000,
+                                                         patience=3), probes=20000),
+    "dubins3d-avoid": dict(config=dict(rounds=6, steps_per_round=300, lr=5e-5,
+                                       supervision_weight=0.2, failure_weight=5.0, patience=3),
+                           probes=10000),
     "poor": dict(config=dict(rounds=8, steps_per_round=200, points=2000, focus_points=500,
                              band_points=500, supervision_points=1000, patience=3),
                  probes=4000),
@@ -76,12 +88,19 @@ def load_start(name: str):
 
 def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, threads: int) -> dict:
     s = SETTINGS[name]
+    start = s.get("start")
     config = RefineConfig(**s["config"], threads=threads, progress=False)
     evaluate = scenario_evaluator(epsilon=1e-3, beta=1e-6, probes=s["probes"],
                                   validate_samples=validate)
     out = runs / name
     t0 = time.perf_counter()
-    res = refine(load_start(name), evaluate, out, config, resume=True, max_rounds=max_rounds)
+    if start is not None:
+        from training.io import load_value_function
+
+        vf = load_value_function(start)
+    else:
+        vf = load_start(name)
+    res = refine(vf, evaluate, out, config, resume=True, max_rounds=max_rounds)
     wall = 0.0
     rounds = []
     for h in res.history:
@@ -93,7 +112,8 @@ def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, thr
                        "probe_failures_in_learned_set": h.get("probe_failures_in_learned_set"),
                        "train_losses": h.get("train_losses"), "train_s": h.get("train_s")})
         wall += h.get("train_s", 0.0) or 0.0
-    record = {"system": name, "settings": {"refine": config.to_dict(), "probes": s["probes"],
+    record = {"system": name, "start": str(start or name.split(":")[0]),
+              "settings": {"refine": config.to_dict(), "probes": s["probes"],
                                            "round_epsilon": 1e-3, "round_beta": 1e-6,
                                            "validate": validate},
               "rounds": rounds, "best_round": res.best_round,

@@ -133,6 +133,8 @@ def test_refine_rejects_bad_evaluations_and_configs(tmp_path):
         RefineConfig(steps_per_round=-1)
     with pytest.raises(ValueError, match="lr"):
         RefineConfig(lr=float("nan"))
+    with pytest.raises(ValueError, match="failure_weight"):
+        RefineConfig(failure_weight=-1.0)
     with pytest.raises(TypeError, match="NeuralValueFunction"):
         refine(object(), bad, tmp_path / "b")
 

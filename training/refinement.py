@@ -78,6 +78,10 @@ class RefineConfig:
         band_points: points per step drawn from the latest band states (the same jitter).
         supervision_points: rollout supervision rows per step; 0 turns the rollout loss off.
         supervision_weight: ``w_sup``.
+        failure_weight: ``None``: one mean over all supervision rows (failed rollouts are rare, so
+            the sound bounds dominate it); a number ``w_f``: class-balanced, ``w_sup`` times the
+            mean over sound rows plus ``w_f`` times the mean over failed-rollout rows, half of
+            ``supervision_points`` drawn from each.
         supervision_pool: most sound rollout rows kept across rounds (newest first).
         boundary_weight: weight of the terminal loss ``mean |V(x, 0) - l(x)|`` on a quarter of the
             uniform points, for the ``vanilla`` and ``residual`` forms (``exact`` has it built in).
@@ -97,6 +101,7 @@ class RefineConfig:
     band_points: int = 2000
     supervision_points: int = 4000
     supervision_weight: float = 1.0
+    failure_weight: float | None = None
     supervision_pool: int = 400_000
     boundary_weight: float = 1.0
     patience: int = 2
@@ -121,6 +126,11 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
+        if self.failure_weight is not None and not (
+                isinstance(self.failure_weight, (int, float)) and
+                math.isfinite(self.failure_weight) and self.failure_weight >= 0):
+            raise ValueError("RefineConfig.failure_weight must be None or a finite number >= 0, "
+                             f"got {self.failure_weight!r}")
         for name in ("supervision_weight", "min_gain", "boundary_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -261,7 +271,8 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
     sup_x = torch.cat([pool.x, fx])
     sup_t = torch.cat([pool.tau, ft])
     sup_c = torch.cat([pool.cost, fc])
-    n_sup = config.supervision_points if sup_x.shape[0] and config.supervision_weight > 0 else 0
+    weighted = config.supervision_weight > 0 or (config.failure_weight or 0) > 0
+    n_sup = config.supervision_points if sup_x.shape[0] and weighted else 0
     tail = max(1, config.steps_per_round // 10)
     sums = {"loss": 0.0, "pde": 0.0, "supervision": 0.0}
     for step in range(config.steps_per_round):
@@ -285,11 +296,22 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
             loss = loss + config.boundary_weight * reduce(v0 - system.target(x0.to(device)),
                                                           config.loss_norm)
         sup = None
-        if n_sup:
+        if n_sup and config.failure_weight is None:  # one pool, one mean
             idx = torch.randint(sup_x.shape[0], (n_sup,), generator=g)
             vs = vf.value(sup_x[idx].to(device), sup_t[idx].to(device))
             sup = rollout_bound_loss(system.mode, vs, sup_c[idx].to(device), config.loss_norm)
             loss = pde + config.supervision_weight * sup
+        elif n_sup:  # balanced: half the rows from each class, one mean per class
+            sup = torch.zeros((), device=device)
+            for (px, pt, pc), w in (((pool.x, pool.tau, pool.cost), config.supervision_weight),
+                                    ((fx, ft, fc), config.failure_weight)):
+                if px.shape[0] == 0 or w == 0:
+                    continue
+                idx = torch.randint(px.shape[0], (max(1, n_sup // 2),), generator=g)
+                vs = vf.value(px[idx].to(device), pt[idx].to(device))
+                sup = sup + w * rollout_bound_loss(system.mode, vs, pc[idx].to(device),
+                                                   config.loss_norm)
+            loss = pde + sup
         if not torch.isfinite(loss):
             raise FloatingPointError(f"refinement round {r}: non-finite loss at step {step}")
         optim.zero_grad(set_to_none=True)
