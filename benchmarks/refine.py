@@ -90,10 +90,12 @@ def load_start(name: str):
     return load_pretrained(name)
 
 
-def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, threads: int) -> dict:
+def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, threads: int,
+               rounds: int | None = None) -> dict:
     s = SETTINGS[name]
     start = s.get("start")
-    config = RefineConfig(**s["config"], threads=threads, progress=False)
+    cfg = dict(s["config"], **({} if rounds is None else {"rounds": rounds}))
+    config = RefineConfig(**cfg, threads=threads, progress=False)
     evaluate = scenario_evaluator(epsilon=1e-3, beta=1e-6, probes=s["probes"],
                                   validate_samples=validate)
     out = runs / name
@@ -233,6 +235,9 @@ def main() -> None:
     ap.add_argument("--validate", type=int, default=20000,
                     help="fresh states validating each round's certified set")
     ap.add_argument("--max-rounds", type=int, default=None, help="pause after this round")
+    ap.add_argument("--rounds", type=int, default=None,
+                    help="override the rounds of the settings (a run resumed with fewer rounds "
+                         "than it has done ends there and is certified)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--plot-only", action="store_true")
     ap.add_argument("--figures", action="store_true",
@@ -242,7 +247,8 @@ def main() -> None:
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
     if not args.plot_only:
         for name in args.systems:
-            rec = run_system(name, args.runs, args.validate, args.max_rounds, args.threads)
+            rec = run_system(name, args.runs, args.validate, args.max_rounds, args.threads,
+                             args.rounds)
             # re-read: another process may have written other systems meanwhile
             results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
             results["systems"][name] = rec
