@@ -31,7 +31,7 @@ __all__ = ["register"]
 
 _CONFIG_ARGS = ("rounds", "steps_per_round", "lr", "lr_decay", "points", "focus_points",
                 "focus_scale", "band_points", "supervision_points", "supervision_weight",
-                "patience", "seed", "threads")
+                "failure_weight", "patience", "seed", "threads")
 
 
 def _table(history: list[dict]) -> str:
@@ -153,6 +153,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="rollout supervision rows per step (0: off)")
     p.add_argument("--supervision-weight", type=float, default=d.supervision_weight,
                    help="weight of the rollout supervision loss")
+    p.add_argument("--failure-weight", type=float, default=None,
+                   help="class-balanced rollout loss: weight of the failed-rollout rows "
+                        "(default: one mean over all rows)")
     p.add_argument("--patience", type=int, default=d.patience,
                    help="rounds without growth of the certified volume before stopping")
     p.add_argument("--probes", type=int, default=20000, help="states rolled out per round")
