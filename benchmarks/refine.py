@@ -63,6 +63,11 @@ SETTINGS = {
                                                          supervision_weight=0.2,
                                                          failure_weight=5.0, focus_points=4000,
                                                          patience=3), probes=20000),
+    # balanced loss and a third of the probes in the band just inside the verified level
+    "multi-vehicle-collision:band": dict(config=dict(rounds=6, steps_per_round=400, lr=5e-5,
+                                                     supervision_weight=0.2, failure_weight=5.0,
+                                                     focus_points=4000, patience=3),
+                                         probes=20000, band_probe_share=0.34),
     "poor:balanced": dict(config=dict(rounds=8, steps_per_round=200, lr=5e-5, points=2000,
                                       focus_points=500, band_points=500, supervision_points=1000,
                                       supervision_weight=0.2, failure_weight=5.0, patience=3),
@@ -97,7 +102,8 @@ def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, thr
     cfg = dict(s["config"], **({} if rounds is None else {"rounds": rounds}))
     config = RefineConfig(**cfg, threads=threads, progress=False)
     evaluate = scenario_evaluator(epsilon=1e-3, beta=1e-6, probes=s["probes"],
-                                  validate_samples=validate)
+                                  validate_samples=validate,
+                                  band_probe_share=s.get("band_probe_share", 0.0))
     out = runs / name
     t0 = time.perf_counter()
     if start is not None:

@@ -103,7 +103,9 @@ def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
 
 def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str = "pilot",
                        probes: int = 20000, record_every: int | None = None,
-                       volume_samples: int = 200_000, validate_samples: int = 0, seed: int = 0,
+                       volume_samples: int = 200_000, validate_samples: int = 0,
+                       band_probe_share: float = 0.0, band_probe_volume: float = 0.05,
+                       seed: int = 0,
                        rollout_config: RolloutConfig | None = None, progress: bool = False,
                        **verify_kwargs):
     """An evaluator ``(vf, round) -> training.refinement.RoundEvaluation`` (module docstring).
@@ -115,6 +117,10 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
         volume_samples: domain states for the volume estimates.
         validate_samples: if > 0, fresh states uniform on the certified set rolled out to
             report its violation rate (``info["validation"]``: states, failures, rate).
+        band_probe_share: share of the probes drawn from the band just inside the verified level
+            that holds ``band_probe_volume`` of the certified set (avoid
+            ``{delta < V <= q}``), where the largest failing values, which set the next round's
+            level, lie; the rest is split between the domain and the learned set as before.
         seed: base seed (round ``r`` verifies with seed ``seed + r`` and samples from
             ``derive_seed(seed, 7, r)``).
         rollout_config: integrator and ``dt`` of both the verification and the probes.
@@ -138,12 +144,23 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
             v = _values(vf, xv, T)
         learned = float(level_mask(v, 0.0, mode).float().mean())
         certified = float(level_mask(v, res.delta, mode).float().mean()) if res.certified else 0.0
-        half = probes // 2
-        parts = [system.sample_domain(probes - half, g)]
+        n_band = int(round(band_probe_share * probes)) if res.certified else 0
+        half = (probes - n_band) // 2
+        parts = [system.sample_domain(probes - n_band - half, g)]
         try:
             parts.append(sample_level_set(vf, half, 0.0, g, torch.float32, "cpu")[0])
         except EmptyLevelSetError:
             pass
+        if n_band:
+            inside_v = v[level_mask(v, res.delta, mode)]
+            if inside_v.numel():
+                q = torch.quantile(inside_v.double(), band_probe_volume if mode == "avoid"
+                                   else 1 - band_probe_volume).item()
+                try:
+                    parts.append(sample_level_set(vf, n_band, res.delta, g, torch.float32, "cpu",
+                                                  width=abs(q - res.delta))[0])
+                except EmptyLevelSetError:
+                    pass
         x0 = torch.cat(parts)
         K = config.steps(T)
         every = record_every or max(1, math.ceil(K / 8))
