@@ -11,6 +11,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["verify", "dubins3d-avoid", "--epsilon", "0.01", "--beta", "1e-6", "--dt", "0.005",
+        "--n-samples", "12000",
         "--shard-size", "128", "--dt-check-samples", "0", "--quiet", "--threads", "1"]
 
 

@@ -379,8 +379,13 @@ def refine(
 
         st = json.loads(state_path.read_text())
         want = config.to_dict()
-        diff = {k: (st["config"].get(k), v) for k, v in want.items()
-                if st["config"].get(k) != v and k not in RefineConfig.NON_SEMANTIC}
+        # fields added later: what runs written before them did
+        had = {"boundary_weight": 0.0, "failure_weight": None, **st["config"]}
+        ignore = set(RefineConfig.NON_SEMANTIC)
+        if vf.parameterization == "exact":
+            ignore.add("boundary_weight")  # the exact form has no terminal loss
+        diff = {k: (had.get(k), v) for k, v in want.items()
+                if had.get(k) != v and k not in ignore}
         if diff:
             raise ValueError(f"{out}: cannot resume with a different refinement config "
                              f"(checkpoint vs now: {diff})")
