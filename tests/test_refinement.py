@@ -165,3 +165,52 @@ def test_hjr_refine_pauses_resumes_and_certifies(tmp_path, capsys):
     assert info["rounds"] == 3 and info["certified_round"] in (0, info["best_round"])
     vols = info["certified_volumes"]
     assert vols[str(info["certified_round"])] == max(vols.values())  # never worse than the input
+
+
+def _tiny(tmp_path):
+    system = SingleIntegrator(dim=2, mode="avoid")
+    vf = random_value_function(system, width=16, depth=1, seed=2, omega_0=10.0, output_scale=0.3)
+    cfg = RefineConfig(rounds=2, steps_per_round=10, points=200, focus_points=50, band_points=50,
+                       supervision_points=100, threads=1, progress=False)
+    return vf, cfg
+
+
+def test_band_probes_lie_just_inside_the_verified_level(tmp_path):
+    vf, _ = _tiny(tmp_path)
+    n = 600
+    evaluate = scenario_evaluator(epsilon=0.05, beta=0.01, probes=n, volume_samples=20000,
+                                  rollout_config=ROLL, shard_size=512, band_probe_share=0.5,
+                                  band_probe_volume=0.05)
+    ev = evaluate(vf, 0)
+    assert ev.certified
+    starts = ev.supervision_x[:n]  # the start rows come first, in probe order: band last
+    with torch.no_grad():
+        v = vf.value(starts, torch.full((n,), 1.0))
+    band = v[-n // 2:]
+    assert (band > ev.delta).all()
+    x = vf.system.sample_domain(20000, torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        vv = vf.value(x, torch.full((x.shape[0],), 1.0))
+    inside = vv[vv > ev.delta]
+    # the band holds 5% of the certified set: its values stay below the certified set's 10% point
+    assert band.max() <= torch.quantile(inside, 0.10)
+
+
+def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
+    import json
+
+    vf, cfg = _tiny(tmp_path)
+    evaluate = scenario_evaluator(epsilon=0.05, beta=0.01, probes=200, volume_samples=5000,
+                                  rollout_config=ROLL, shard_size=512)
+    refine(vf, evaluate, tmp_path / "run", cfg, max_rounds=1)
+    state_path = tmp_path / "run" / "refine_state.json"
+    st = json.loads(state_path.read_text())
+    for k in ("boundary_weight", "failure_weight", "keep_rounds"):
+        st["config"].pop(k)
+    state_path.write_text(json.dumps(st))
+    res = refine(vf, evaluate, tmp_path / "run", cfg, resume=True)
+    assert [h["round"] for h in res.history] == [0, 1, 2]
+    with pytest.raises(ValueError, match="failure_weight"):
+        refine(vf, evaluate, tmp_path / "run", RefineConfig(**{**cfg.to_dict(),
+                                                              "failure_weight": 1.0}),
+               resume=True)
