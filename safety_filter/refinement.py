@@ -206,14 +206,17 @@ def certify_final(refined, epsilon: float = 1e-3, beta: float = 1e-16, seed: int
     round *and* round 0 (the input model) are verified at ``(epsilon, beta)`` and the one with the
     larger certified volume (``volume_samples`` domain states, the same for both) is returned:
     ``(value function, VerificationResult, round, {round: volume})``. ``refined`` is a
-    :class:`training.refinement.RefineResult` whose run kept ``rounds/`` (``keep_rounds``).
+    :class:`training.refinement.RefineResult`; the input is compared only when the run kept
+    ``rounds/`` (``keep_rounds``, the default).
     """
     from safety_filter.verify import verify
     from training.io import load_value_function
 
     best = refined.value_function
     system = best.system
-    rounds = [refined.best_round] if refined.best_round == 0 else [refined.best_round, 0]
+    rounds = [refined.best_round]
+    if refined.best_round != 0 and (refined.out_dir / "rounds" / "round-000" / "model.json").exists():
+        rounds.append(0)  # without keep_rounds the input is not on disk: the best round alone
     g = torch.Generator().manual_seed(derive_seed(seed, 11))
     x = system.sample_domain(volume_samples, g)
     chosen = None
