@@ -15,10 +15,17 @@ ARGS = ["verify", "dubins3d-avoid", "--epsilon", "0.01", "--beta", "1e-6", "--dt
         "--shard-size", "128", "--dt-check-samples", "0", "--quiet", "--threads", "1"]
 
 
+def _child_signals() -> None:
+    """In the child before exec: SIGINT unblocked and at its default (a blocked or ignored SIGINT
+    is inherited through exec, e.g. from a library that blocked it in the test process)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _hjr(args):
     return subprocess.Popen([sys.executable, "-m", "hjr", *args], cwd=ROOT,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_child_signals)
 
 
 def test_sigint_keeps_the_journal_and_the_rerun_completes(tmp_path):
