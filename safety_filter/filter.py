@@ -190,6 +190,14 @@ class FilterInfo:
     expired: torch.Tensor
 
 
+def require_env_system(what: str, system: Any, env_system: Any) -> None:
+    """``ValueError`` unless ``system`` (of the value function or filter named ``what``) is the
+    env's system."""
+    if not system.same_as(env_system):
+        raise ValueError(f"{what} is for {system.spec()}, the env's system is "
+                         f"{env_system.spec()}")
+
+
 class SafetyFilter:
     """The safety filter on batches of states, in two modes.
 
@@ -379,9 +387,7 @@ class SafetyFilter:
             if not hasattr(base, attr):
                 raise TypeError(f"{type(base).__name__} is not an hj_envs reachability env "
                                 f"(no {attr!r}); the safety filter needs one underneath")
-        if not value_function.system.same_as(base.system):
-            raise ValueError(f"value function is for {value_function.system.spec()}, the env's "
-                             f"system is {base.system.spec()}")
+        require_env_system("value function", value_function.system, base.system)
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
                    hold=hold, margin_samples=margin_samples, margin_seed=margin_seed)

@@ -24,7 +24,7 @@ import time
 
 import torch
 
-from safety_filter.rollout import RolloutConfig, _policy_step, exits_domain, rollout
+from safety_filter.rollout import DomainBox, RolloutConfig, _policy_step, rollout
 from safety_filter.sampling import (
     EmptyLevelSetError,
     _values,
@@ -69,7 +69,8 @@ def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
     rec = list(range(0, K, record_every))
     rec_set = set(rec)
     xs, cs, J0s = [], [], []
-    exits = config.domain_exit == "reach-fails" and system.mode == "reach"
+    box = DomainBox(system, x0) if (config.domain_exit == "reach-fails" and
+                                    system.mode == "reach") else None
     with torch.no_grad():
         for chunk in x0.split(int(batch_size)):
             x = chunk
@@ -79,9 +80,8 @@ def trajectory_costs(vf, x0: torch.Tensor, config: RolloutConfig | None = None,
             for k in range(K):
                 x = _policy_step(vf, system, x, T - k * config.dt, config.dt, config.integrator)
                 lk = system.target(x)
-                if exits:  # left the domain outside the target: l = +inf from there on
-                    dead = dead | (exits_domain(system, x) & (lk > 0))
-                    lk = torch.where(dead, torch.full_like(lk, math.inf), lk)
+                if box is not None:  # left the domain outside the target: l = +inf from there on
+                    lk, dead = box.mask_exits(x, lk, dead)
                 ls.append(lk)
                 if k + 1 in rec_set:
                     kept.append(x)

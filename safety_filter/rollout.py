@@ -43,8 +43,7 @@ import torch
 
 from hj_envs.integrators import INTEGRATORS, step_tensor
 
-__all__ = ["DOMAIN_EXIT", "RolloutConfig", "RolloutResult", "check_dt", "exits_domain",
-           "rollout"]
+__all__ = ["DOMAIN_EXIT", "DomainBox", "RolloutConfig", "RolloutResult", "check_dt", "rollout"]
 
 #: what a trajectory leaving the domain means (RolloutConfig.domain_exit)
 DOMAIN_EXIT = ("reach-fails", "ignore")
@@ -119,14 +118,28 @@ class RolloutResult:
     steps: int
 
 
-def exits_domain(system, x: torch.Tensor) -> torch.Tensor:
-    """``[B, n] -> [B]`` bool: outside the domain box in some non-periodic dimension (the envs'
-    ``Task.in_domain``, negated)."""
-    dims = [i for i in range(system.state_dim) if i not in system.periodic_dims]
-    lo = torch.tensor([system.domain_low[i] for i in dims], dtype=x.dtype, device=x.device)
-    hi = torch.tensor([system.domain_high[i] for i in dims], dtype=x.dtype, device=x.device)
-    xs = x[:, dims]
-    return ((xs < lo) | (xs > hi)).any(-1)
+class DomainBox:
+    """The domain's non-periodic box on a device and dtype, built once per batch of rollouts."""
+
+    def __init__(self, system, like: torch.Tensor):
+        self.dims = [i for i in range(system.state_dim) if i not in system.periodic_dims]
+        self.lo = torch.tensor([system.domain_low[i] for i in self.dims], dtype=like.dtype,
+                               device=like.device)
+        self.hi = torch.tensor([system.domain_high[i] for i in self.dims], dtype=like.dtype,
+                               device=like.device)
+
+    def outside(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, n] -> [B]`` bool: outside the box in some non-periodic dimension (the envs'
+        ``Task.in_domain``, negated)."""
+        xs = x[:, self.dims]
+        return ((xs < self.lo) | (xs > self.hi)).any(-1)
+
+    def mask_exits(self, x: torch.Tensor, l: torch.Tensor, dead: torch.Tensor):
+        """The ``"reach-fails"`` rule on one step: a trajectory that is outside the box and not in
+        the target is dead from here on, and ``l`` is ``+inf`` on dead rows. Returns
+        ``(l, dead)``."""
+        dead = dead | (self.outside(x) & (l > 0))
+        return torch.where(dead, torch.full_like(l, math.inf), l), dead
 
 
 def _policy_step(vf, system, x: torch.Tensor, tau: float, dt: float, method: str) -> torch.Tensor:
@@ -151,6 +164,7 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
     x = x0
     idx = torch.arange(B, device=x0.device)
     exits = config.domain_exit == "reach-fails" and not avoid
+    box = DomainBox(system, x0) if exits else None
     dead = torch.zeros(B, dtype=torch.bool, device=x0.device) if exits and not shortcuts else None
     l = system.target(x)
     cost = None if shortcuts else l.clone()  # running minimum of l (no shortcuts)
@@ -159,8 +173,7 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
         time_left = horizon - k * dt
         if not shortcuts:
             if dead is not None and k > 0:  # left the domain outside the target: l = +inf on
-                dead = dead | (exits_domain(system, x) & (l > 0))
-                l = torch.where(dead, torch.full_like(l, math.inf), l)
+                l, dead = box.mask_exits(x, l, dead)
             if k > 0:
                 cost = torch.minimum(cost, l)
         else:
@@ -175,7 +188,7 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool):
             else:
                 hopeless = torch.zeros_like(hit)
             if exits:  # left the domain before the target: failed
-                hopeless = hopeless | (exits_domain(system, x) & ~hit)
+                hopeless = hopeless | (box.outside(x) & ~hit)
             if avoid:
                 failed[idx[hit]] = True
             else:

@@ -41,7 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from hj_envs.value import ValueFunction
-from safety_filter.filter import SafetyFilter
+from safety_filter.filter import SafetyFilter, require_env_system
 
 __all__ = ["AppliedActionReplayBuffer", "NativeVecEnv", "SafetyStatsCallback", "filtered_vec_env"]
 
@@ -97,9 +97,7 @@ class NativeVecEnv(VecEnv):
             if not isinstance(filter, SafetyFilter):
                 raise TypeError(f"filter must be a SafetyFilter or None, got "
                                 f"{type(filter).__name__}")
-            if not filter.system.same_as(base.system):
-                raise ValueError(f"the filter is for {filter.system.spec()}, the env's system is "
-                                 f"{base.system.spec()}")
+            require_env_system("the filter", filter.system, base.system)
             if (filter.dt, filter.integrator, filter.substeps) != (
                     base.task.dt, base.integrator, base.substeps):
                 raise ValueError("the filter's step (dt, integrator, substeps) = "

@@ -41,18 +41,19 @@ is passed in. Shapes: states ``[B, n]``, times and values ``[B]``.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import safetensors.torch
 import torch
 
 from hj_envs.cpu import set_threads
-from hj_envs.fileio import atomic_write_json
+from hj_envs.fileio import atomic_write_bytes, atomic_write_json
 from training.io import load_value_function, save_value_function
 from training.losses import hjb_residual, reduce, rollout_bound_loss
 from training.value_function import NeuralValueFunction
@@ -226,10 +227,9 @@ class _Pool:
         self.cost = torch.cat([cost.float(), self.cost])[: self.cap]
 
     def save(self, path: Path) -> None:
-        tmp = path.with_suffix(".tmp")
-        safetensors.torch.save_file({"x": self.x.contiguous(), "tau": self.tau.contiguous(),
-                                     "cost": self.cost.contiguous()}, str(tmp))
-        os.replace(tmp, path)
+        atomic_write_bytes(path, safetensors.torch.save({"x": self.x.contiguous(),
+                                                         "tau": self.tau.contiguous(),
+                                                         "cost": self.cost.contiguous()}))
 
     def load(self, path: Path) -> None:
         d = safetensors.torch.load_file(str(path))
@@ -268,11 +268,14 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
     fail_rows = ~_succeeded(system.mode, ev.supervision_cost)
     fx, ft, fc = (ev.supervision_x[fail_rows].float(), ev.supervision_tau[fail_rows].float(),
                   ev.supervision_cost[fail_rows].float())
-    sup_x = torch.cat([pool.x, fx])
-    sup_t = torch.cat([pool.tau, ft])
-    sup_c = torch.cat([pool.cost, fc])
+    pooled = config.failure_weight is None
+    if pooled:  # one pool of sound and failed rows (the balanced loss draws from each apart)
+        sup_x = torch.cat([pool.x, fx])
+        sup_t = torch.cat([pool.tau, ft])
+        sup_c = torch.cat([pool.cost, fc])
     weighted = config.supervision_weight > 0 or (config.failure_weight or 0) > 0
-    n_sup = config.supervision_points if sup_x.shape[0] and weighted else 0
+    rows = pool.x.shape[0] + fx.shape[0]
+    n_sup = config.supervision_points if rows and weighted else 0
     tail = max(1, config.steps_per_round // 10)
     sums = {"loss": 0.0, "pde": 0.0, "supervision": 0.0}
     for step in range(config.steps_per_round):
@@ -296,7 +299,7 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
             loss = loss + config.boundary_weight * reduce(v0 - system.target(x0.to(device)),
                                                           config.loss_norm)
         sup = None
-        if n_sup and config.failure_weight is None:  # one pool, one mean
+        if n_sup and pooled:  # one pool, one mean
             idx = torch.randint(sup_x.shape[0], (n_sup,), generator=g)
             vs = vf.value(sup_x[idx].to(device), sup_t[idx].to(device))
             sup = rollout_bound_loss(system.mode, vs, sup_c[idx].to(device), config.loss_norm)
@@ -375,8 +378,6 @@ def refine(
         if not resume:
             raise ValueError(f"{out} already holds a refinement run; pass resume=True (--resume) "
                              "to continue it, or choose another output directory")
-        import json
-
         st = json.loads(state_path.read_text())
         want = config.to_dict()
         # fields added later: what runs written before them did
@@ -455,6 +456,3 @@ def refine(
     return RefineResult(best_vf, int(best["round"]), float(best["certified_volume"]), history,
                         out, stopped or f"paused after round {limit}")
 
-
-# keep the field list of the config importable for the CLI
-CONFIG_FIELDS = tuple(f.name for f in fields(RefineConfig))
