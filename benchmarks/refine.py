@@ -54,6 +54,11 @@ SETTINGS = {
                                             lr_decay=0.85, patience=8), probes=10000,
                                 start=ROOT / "runs" / "bench-refine" / "rocket-landing" /
                                 "rounds" / "round-003"),
+    # the state-constrained rocket (land without leaving the position box), from its 8000-step
+    # CPU run (hjr train rocket-landing --preset cpu --steps 8000 --curriculum-steps 6000)
+    "rocket-landing:ra": dict(config=dict(rounds=6, steps_per_round=500, lr=1e-4, lr_decay=0.85,
+                                          patience=3), probes=10000,
+                              start=ROOT / "runs" / "rocket-ra"),
     # a variant: stronger rollout supervision, more focus points, more probes, lower rate
     "multi-vehicle-collision:strong": dict(config=dict(rounds=8, steps_per_round=400, lr=1e-4,
                                                        supervision_weight=5.0, focus_points=4000,
@@ -72,6 +77,11 @@ SETTINGS = {
                                       focus_points=500, band_points=500, supervision_points=1000,
                                       supervision_weight=0.2, failure_weight=5.0, patience=3),
                           probes=4000),
+    # the poor network with more training per round, stronger rollout supervision, 5x probes
+    "poor:strong": dict(config=dict(rounds=6, steps_per_round=500, lr=5e-5, points=2000,
+                                    focus_points=2000, band_points=1000, supervision_points=2000,
+                                    supervision_weight=1.0, failure_weight=5.0, patience=3),
+                        probes=20000),
     "dubins3d-avoid": dict(config=dict(rounds=6, steps_per_round=300, lr=5e-5,
                                        supervision_weight=0.2, failure_weight=5.0, patience=3),
                            probes=10000),

@@ -162,6 +162,42 @@ class ControlAffineSystem:
         """Constructor arguments that rebuild this system (JSON-serialisable)."""
         raise NotImplementedError
 
+    # ----------------------------------------------------------------- state constraint (optional)
+    @property
+    def exit_dims(self) -> tuple[int, ...]:
+        """Dimensions whose domain bounds are physical limits: an env episode ends when the state
+        leaves them, and reach rollouts under ``domain_exit="reach-fails"`` fail there. Default:
+        every non-periodic dimension (the whole box); a system whose other bounds only delimit
+        where states are sampled and trained (the rocket's velocities and rate) narrows it."""
+        return tuple(i for i in range(self.state_dim) if i not in self.periodic_dims)
+
+    #: reach mode: the value is a reach-avoid value that must also keep the state inside the
+    #: exit box, ``c(x) = max_{i in exit_dims} max(low_i - x_i, x_i - high_i) <= 0`` along the
+    #: path (:meth:`constraint`); the target is then ``max(l, c)`` (the system's
+    #: ``target_columns`` returns it) and training adds the constraint term to the HJB-VI
+    #: (:func:`training.losses.hjb_residual`).
+    state_constrained: bool = False
+
+    def exit_violation_columns(self, s: Sequence[Column], ops: type) -> Column:
+        """``c(x) = max_{i in exit_dims} max(low_i - x_i, x_i - high_i)``: ``<= 0`` inside the exit
+        box, the distance outside it along the worst dimension."""
+        out: Column | None = None
+        for i in self.exit_dims:
+            v = ops.maximum(self.domain_low[i] - s[i], s[i] - self.domain_high[i])
+            out = v if out is None else ops.maximum(out, v)
+        if out is None:
+            raise ValueError(f"{self.name}: no exit dimensions, so no exit box")
+        return out
+
+    def constraint(self, x: torch.Tensor) -> torch.Tensor | None:
+        """``c(x)`` (:meth:`exit_violation_columns`), ``[B, n] -> [B]``, for a state-constrained
+        system; None otherwise."""
+        if not self.state_constrained:
+            return None
+        self._check(x)
+        out = self.exit_violation_columns(x.unbind(-1), TorchOps)
+        return out if isinstance(out, torch.Tensor) else torch.full(x.shape[:-1], float(out))
+
     # ----------------------------------------------------------------- derived, column form
     @property
     def state_dim(self) -> int:

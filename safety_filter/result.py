@@ -79,6 +79,20 @@ class VerificationResult:
     def iterations(self) -> int:
         return len(self.history)
 
+    def _exit_note(self) -> str:
+        """``" (its bounds on px, py)"`` when the system's exit dimensions are fewer than its
+        non-periodic ones (the rocket's velocity and rate bounds are not exits); else ``""``."""
+        try:
+            from hj_envs.systems import system_from_spec  # noqa: PLC0415
+
+            system = system_from_spec(self.system_spec)
+        except (ValueError, KeyError, TypeError):
+            return ""
+        box = [i for i in range(system.state_dim) if i not in system.periodic_dims]
+        if list(system.exit_dims) == box:
+            return ""
+        return f" (its bounds on {', '.join(system.state_names[i] for i in system.exit_dims)})"
+
     @property
     def guarantee(self) -> str:
         """The statement this result supports, in words."""
@@ -89,7 +103,7 @@ class VerificationResult:
         else:
             rec, bad = (f"{{x in domain : V(x, T={T:g}) < {_fmt(self.delta)}}}",
                         "fails to reach the goal within the horizon"
-                        + (" without leaving the domain"
+                        + (" without leaving the domain" + self._exit_note()
                            if self.rollout.get("domain_exit") == "reach-fails" else ""))
         rollout_s = (f"{self.rollout['integrator']} integration, dt={self.rollout['dt']:g}")
         if self.certified:

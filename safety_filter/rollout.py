@@ -119,17 +119,18 @@ class RolloutResult:
 
 
 class DomainBox:
-    """The domain's non-periodic box on a device and dtype, built once per batch of rollouts."""
+    """The domain's exit box (:attr:`~hj_envs.system.ControlAffineSystem.exit_dims`, by default
+    every non-periodic dimension) on a device and dtype, built once per batch of rollouts."""
 
     def __init__(self, system, like: torch.Tensor):
-        self.dims = [i for i in range(system.state_dim) if i not in system.periodic_dims]
+        self.dims = list(system.exit_dims)
         self.lo = torch.tensor([system.domain_low[i] for i in self.dims], dtype=like.dtype,
                                device=like.device)
         self.hi = torch.tensor([system.domain_high[i] for i in self.dims], dtype=like.dtype,
                                device=like.device)
 
     def outside(self, x: torch.Tensor) -> torch.Tensor:
-        """``[B, n] -> [B]`` bool: outside the box in some non-periodic dimension (the envs'
+        """``[B, n] -> [B]`` bool: outside the box in some exit dimension (the envs'
         ``Task.in_domain``, negated)."""
         xs = x[:, self.dims]
         return ((xs < self.lo) | (xs > self.hi)).any(-1)

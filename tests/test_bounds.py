@@ -95,7 +95,9 @@ def _true_min_l_pursuit(system, x0, K, dt, method):
 @pytest.mark.parametrize("name", ["dubins3d-avoid", "multi-vehicle-collision", "rocket-landing"])
 @pytest.mark.parametrize("method", ["euler", "rk4"])
 def test_bounds_hold_on_every_trajectory(name, method):
-    system = make_system(name)
+    # the rocket's ballistic bounds are on the plain target l; the constrained rocket keeps the
+    # lower one and drops the upper (tests/test_state_constraint.py)
+    system = make_system(name, **({"state_constraint": False} if name == "rocket-landing" else {}))
     g = torch.Generator().manual_seed(1)
     B = 1500
     x0 = system.sample_domain(B, g).double()

@@ -7,6 +7,7 @@ import pytest
 
 from hjr.main import main
 from safety_filter.pretrained import load_verified, verified_names
+from safety_filter.scenario import confirm_plan
 
 
 def test_shipped_certificates_bind_to_shipped_weights():
@@ -15,7 +16,13 @@ def test_shipped_certificates_bind_to_shipped_weights():
     for name in names:
         vf, cert = load_verified(name)  # raises if the weights changed after verification
         assert cert["certified"] and cert["epsilon"] <= 1e-3 and cert["beta"] <= 1e-16
-        assert cert["n_samples"] >= 75683
+        assert cert["confidence_bound"] <= cert["beta"]
+        if cert.get("method", "paper") == "paper":
+            assert cert["n_samples"] >= 75683
+        else:  # the pilot method's confirming test: the exact binomial N of its plan
+            plan = confirm_plan(cert["epsilon"], cert["beta"], cert["robust_k"],
+                                cert["max_iterations"], cert["confirm"]["slack"])
+            assert cert["n_samples"] >= plan.n and plan.bound <= cert["beta"]
 
 
 def test_unknown_verified_model():

@@ -12,7 +12,7 @@ from safety_filter.rollout import RolloutConfig, check_dt, rollout
 def _brute_cost(vf, x0, dt, method, exits=False):
     """Stored-trajectory reference: per-step autograd gradient, all states to the end. With
     ``exits`` (reach, ``domain_exit="reach-fails"``), a trajectory's cost is the minimum of ``l``
-    over the steps before the first one that is outside the domain's non-periodic box and outside
+    over the steps before the first one that is outside the domain's exit box and outside
     the target (found by a plain Python scan of the stored states)."""
     system = vf.system
     K = round(system.horizon / dt)
@@ -35,7 +35,7 @@ def _brute_cost(vf, x0, dt, method, exits=False):
         for k in range(K + 1):
             s = xs[k][b].tolist()
             outside = any(not (system.domain_low[i] <= s[i] <= system.domain_high[i])
-                          for i in range(len(s)) if i not in system.periodic_dims)
+                          for i in system.exit_dims)
             if outside and float(L[k, b]) > 0:
                 break
             best = min(best, float(L[k, b]))
@@ -67,10 +67,12 @@ def test_full_cost_matches_stored_trajectory_reference(mode, method):
 
 
 def test_a_reach_rollout_that_leaves_the_domain_first_fails():
-    """The rocket's zone ``|px| < 20, py < 20`` has no floor while the domain ends at py = 10: a
-    rocket falling through the floor beside the zone and drifting under it "lands" only when
-    domain exits are ignored; the env (and the default) count it as failed."""
-    system = make_system("rocket-landing")
+    """The plain rocket's zone ``|px| < 20, py < 20`` has no floor while the domain ends at
+    py = 10: a rocket falling through the floor beside the zone and drifting under it "lands"
+    only when domain exits are ignored; the env (and the default) count it as failed. The
+    constrained rocket's target ``max(l, c)`` is positive under the ground, so it fails either
+    way."""
+    system = make_system("rocket-landing", state_constraint=False)
     vf = AnalyticValueFunction(system, lambda x, tau: system.target(x), name="target_only")
     # py = 12 falling at 150/s, px = 30 moving left at 100/s: below py = 10 long before |px| < 20
     x0 = torch.tensor([[30.0, 12.0, 0.0, -100.0, -150.0, 0.0]])
@@ -79,6 +81,10 @@ def test_a_reach_rollout_that_leaves_the_domain_first_fails():
     for full in (True, False):
         res = rollout(vf, x0, RolloutConfig(), full=full)
         assert bool(res.failed[0])
+    constrained = make_system("rocket-landing")
+    cvf = AnalyticValueFunction(constrained, lambda x, tau: constrained.target(x), name="l")
+    for cfg in (RolloutConfig(domain_exit="ignore"), RolloutConfig()):
+        assert bool(rollout(cvf, x0, cfg, full=True).failed[0])
     from safety_filter.refinement import trajectory_costs
 
     tc = trajectory_costs(vf, x0, RolloutConfig(), record_every=50)

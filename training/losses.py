@@ -22,6 +22,18 @@ easiest thing a network can output, and training finds it. The loop therefore ca
 ``kink_points`` collocation points near the kinks of ``l`` (``training.sampling.kink_states``) at
 which ``dV/dx`` is taken by central differences (about the minimal-norm subgradient at an apex),
 so the residual there sees the viscosity condition.
+
+State constraint (reach-avoid). A state-constrained reach system
+(:attr:`~hj_envs.system.ControlAffineSystem.state_constrained`, e.g. the rocket, which must land
+without leaving its position box) has the value
+``V(x, tau) = min_u min_{s <= tau} max(l(x(s)), max_{r <= s} c(x(r)))`` with ``c <= 0`` allowed
+(:meth:`~hj_envs.system.ControlAffineSystem.constraint`) and target ``max(l, c)``. It is ``>= c``
+everywhere, and where ``V > c`` the constraint is inactive and the VI above holds; so
+
+    min( max(dV/dtau - H, V - l),  V - c ) = 0
+
+(``V = c`` where the constraint binds, and there the first term is ``>= 0``: waiting does not
+help). Outside the constraint's reach the residual is the plain one.
 """
 
 from __future__ import annotations
@@ -42,7 +54,8 @@ def hjb_residual(
     dv_dtau: torch.Tensor,
     target: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Pointwise HJB-VI residual ``max(dV/dtau - H(x, dV/dx), V - l(x))``.
+    """Pointwise HJB-VI residual ``max(dV/dtau - H(x, dV/dx), V - l(x))``; for a
+    state-constrained system ``min(that, V - c(x))`` (module docstring).
 
     Args:
         system: supplies ``H`` (mode-dependent) and ``l``.
@@ -57,7 +70,9 @@ def hjb_residual(
                          f"grad {tuple(grad_x.shape)}, dv_dtau {tuple(dv_dtau.shape)} disagree")
     lx = system.target(x) if target is None else target
     ham = system.hamiltonian(x, grad_x)
-    return torch.maximum(dv_dtau - ham, value - lx)
+    r = torch.maximum(dv_dtau - ham, value - lx)
+    cx = system.constraint(x)
+    return r if cx is None else torch.minimum(r, value - cx.to(value.dtype))
 
 
 def reduce(r: torch.Tensor, norm: str = "l1") -> torch.Tensor:

@@ -16,15 +16,21 @@ from hj_envs.system import ControlAffineSystem
 
 __all__ = ["ReachabilityEnv", "action_to_control", "observation_space_for"]
 
-#: non-periodic observation bounds are the domain widened by this fraction of its width on each
-#: side; an episode ends as soon as the state leaves the domain, so observations stay inside
+#: observation bounds of the exit dimensions are the domain widened by this fraction of its width
+#: on each side (an episode ends as soon as the state leaves them, so observations stay inside)
 OBS_MARGIN = 0.1
+#: other non-periodic dimensions (the rocket's velocities and rate) may leave the domain; their
+#: bounds are widened by this many widths (the rocket's rate, +-10 rad/s, gets +-210: 2.8 s of
+#: full torque from rest, past its 1 s episodes)
+OBS_FREE_MARGIN = 10.0
 
 
 def observation_space_for(system: ControlAffineSystem) -> gym.spaces.Box:
     low = np.array(system.domain_low, dtype=np.float64)
     high = np.array(system.domain_high, dtype=np.float64)
-    margin = OBS_MARGIN * (high - low)
+    exits = np.zeros(system.state_dim, dtype=bool)
+    exits[list(system.exit_dims)] = True
+    margin = np.where(exits, OBS_MARGIN, OBS_FREE_MARGIN) * (high - low)
     periodic = np.zeros(system.state_dim, dtype=bool)
     periodic[list(system.periodic_dims)] = True
     low = np.where(periodic, low, low - margin)

@@ -61,12 +61,12 @@ class Task:
         raise NotImplementedError
 
     def in_domain(self, s: Sequence[Column]) -> Column:
-        """Bool column: every non-periodic component lies in the system's domain."""
+        """Bool column: every exit dimension (:attr:`ControlAffineSystem.exit_dims`, by default
+        every non-periodic one) lies within the system's domain bounds."""
         sys = self.system
         inside: Column = True
-        for i, v in enumerate(s):
-            if i in sys.periodic_dims:
-                continue
+        for i in sys.exit_dims:
+            v = s[i]
             inside = inside & (v >= sys.domain_low[i]) & (v <= sys.domain_high[i])
         return inside
 

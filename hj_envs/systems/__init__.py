@@ -46,11 +46,19 @@ def make_system(name: str, **params) -> ControlAffineSystem:
         raise ValueError(f"bad parameters for system {name!r}: {e}") from None
 
 
+def _from_stored(factory: Callable[..., ControlAffineSystem], params: dict
+                 ) -> ControlAffineSystem:
+    """``factory(**params)`` for parameters read back from a file: keys the factory's
+    ``LEGACY_PARAMS`` names and ``params`` lacks take their values from before they existed."""
+    legacy = getattr(factory, "LEGACY_PARAMS", None) or {}
+    return factory(**{**{k: v for k, v in legacy.items() if k not in params}, **params})
+
+
 def registry_name(system: ControlAffineSystem) -> str | None:
     """The registry name that rebuilds ``system`` with its params, or None."""
     for key, factory in SYSTEMS.items():
         try:
-            candidate = factory(**system.params())
+            candidate = _from_stored(factory, system.params())
         except (TypeError, ValueError):
             continue
         if candidate.same_as(system):
@@ -64,7 +72,7 @@ def system_from_spec(spec: dict) -> ControlAffineSystem:
     name, mode = spec["name"], spec.get("mode")
     for factory in SYSTEMS.values():
         try:
-            candidate = factory(**params)
+            candidate = _from_stored(factory, params)
         except (TypeError, ValueError):
             continue
         if candidate.name == name and (mode is None or candidate.mode == mode):
