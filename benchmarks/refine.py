@@ -59,6 +59,13 @@ SETTINGS = {
     "rocket-landing:ra": dict(config=dict(rounds=6, steps_per_round=500, lr=1e-4, lr_decay=0.85,
                                           patience=3), probes=10000,
                               start=ROOT / "runs" / "rocket-ra"),
+    # its best round (2) continued with the class-balanced rollout loss at a lower rate: later
+    # rounds of the run above grew the learned set into failing states
+    "rocket-landing:ra-balanced": dict(config=dict(rounds=5, steps_per_round=500, lr=5e-5,
+                                                   failure_weight=5.0, patience=3),
+                                       probes=10000,
+                                       start=ROOT / "runs" / "bench-refine" /
+                                       "rocket-landing:ra" / "rounds" / "round-002"),
     # a variant: stronger rollout supervision, more focus points, more probes, lower rate
     "multi-vehicle-collision:strong": dict(config=dict(rounds=8, steps_per_round=400, lr=1e-4,
                                                        supervision_weight=5.0, focus_points=4000,

@@ -5,7 +5,8 @@ setting with a 1M-sample validation, and write the signed certificate beside the
         --note "refined from the 4000-step CPU run" [--validate 1000000] [--key .keys/hjr-project.pem]
 
 The certificate is ``hjr verify NAME --epsilon 1e-3 --beta 1e-16 --validate N`` (pilot method,
-Euler, dt = 0.0025, reach rollouts fail on leaving the domain), sealed and signed with the
+Euler, dt = 0.0025, reach rollouts fail on leaving the domain; ``--robust-k K`` lets the confirming
+test discard K failures, with N sized for it), sealed and signed with the
 project's private key; it is refused (nothing is written) unless it converges and the validation
 rate stays below epsilon. Run ``scripts/band_certificates.py --models NAME`` afterwards for the
 band file. Results are printed and stored in ``benchmarks/results/shipped_<name>.json``.
@@ -31,6 +32,9 @@ def main(argv=None) -> int:
     p.add_argument("--validate", type=int, default=1_000_000)
     p.add_argument("--key", default=str(ROOT / ".keys" / "hjr-project.pem"))
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--robust-k", type=int, default=0,
+                   help="failures the confirming test may discard (scenario sampling-and-"
+                        "discarding; N grows with k: 39,401 for 0, 213,280 for 100)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from safety_filter.certificate import training_state, write_certificate, write_json_atomic
@@ -42,7 +46,7 @@ def main(argv=None) -> int:
     key = load_private_key(args.key)
     vf = load_value_function(args.source)
     t0 = time.perf_counter()
-    result = verify(vf, 1e-3, 1e-16, 0, progress=False)
+    result = verify(vf, 1e-3, 1e-16, 0, progress=False, robust_k=args.robust_k)
     verify_s = time.perf_counter() - t0
     print(result.summary())
     if not result.certified:
