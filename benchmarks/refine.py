@@ -66,6 +66,13 @@ SETTINGS = {
                                        probes=10000,
                                        start=ROOT / "runs" / "bench-refine" /
                                        "rocket-landing:ra" / "rounds" / "round-002"),
+    # the rocket's recipe on the 9-D model: the pooled run's round 2 (its best at beta 1e-6),
+    # continued with the class-balanced loss at a lower rate
+    "multi-vehicle-collision:pooled-balanced": dict(
+        config=dict(rounds=6, steps_per_round=400, lr=5e-5, supervision_weight=0.2,
+                    failure_weight=5.0, focus_points=4000, patience=3), probes=20000,
+        start=ROOT / "runs" / "bench-refine" / "multi-vehicle-collision" / "rounds" /
+        "round-002"),
     # a variant: stronger rollout supervision, more focus points, more probes, lower rate
     "multi-vehicle-collision:strong": dict(config=dict(rounds=8, steps_per_round=400, lr=1e-4,
                                                        supervision_weight=5.0, focus_points=4000,
