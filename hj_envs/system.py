@@ -164,12 +164,17 @@ class ControlAffineSystem:
 
     # ----------------------------------------------------------------- state constraint (optional)
     @property
+    def bounded_dims(self) -> tuple[int, ...]:
+        """The non-periodic dimensions: those the domain box bounds."""
+        return tuple(i for i in range(self.state_dim) if i not in self.periodic_dims)
+
+    @property
     def exit_dims(self) -> tuple[int, ...]:
         """Dimensions whose domain bounds are physical limits: an env episode ends when the state
         leaves them, and reach rollouts under ``domain_exit="reach-fails"`` fail there. Default:
-        every non-periodic dimension (the whole box); a system whose other bounds only delimit
-        where states are sampled and trained (the rocket's velocities and rate) narrows it."""
-        return tuple(i for i in range(self.state_dim) if i not in self.periodic_dims)
+        :attr:`bounded_dims` (the whole box); a system whose other bounds only delimit where
+        states are sampled and trained (the rocket's velocities and rate) narrows it."""
+        return self.bounded_dims
 
     #: reach mode: the value is a reach-avoid value that must also keep the state inside the
     #: exit box, ``c(x) = max_{i in exit_dims} max(low_i - x_i, x_i - high_i) <= 0`` along the

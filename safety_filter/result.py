@@ -88,8 +88,7 @@ class VerificationResult:
             system = system_from_spec(self.system_spec)
         except (ValueError, KeyError, TypeError):
             return ""
-        box = [i for i in range(system.state_dim) if i not in system.periodic_dims]
-        if list(system.exit_dims) == box:
+        if tuple(system.exit_dims) == system.bounded_dims:
             return ""
         return f" (its bounds on {', '.join(system.state_names[i] for i in system.exit_dims)})"
 

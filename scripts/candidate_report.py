@@ -5,7 +5,7 @@
 
 For a candidate of a shipped avoid model (``dubins3d-avoid`` or ``multi-vehicle-collision``):
 the default verification at the paper setting (eps 1e-3, beta 1e-16, seed 0), the learned and
-certified volumes on 400,000 domain states (seed 3, as ``scripts/ship_model.py`` measures them),
+certified domain fractions on 400,000 states (:func:`hj_envs.metrics.set_volumes`, seed 3),
 4,096 greedy episodes behind the batched filter at margin 0.02 (as
 ``benchmarks/vector_filter_demo.py``), and the per-episode certificate of the demo agent behind
 the single-env filter (eps 0.01, beta 1e-6: 1,375 episodes, seeds from 1,000,000, as
@@ -34,6 +34,7 @@ def main(argv=None) -> int:
 
     import hj_envs  # noqa: F401  (registers the envs)
     from hj_envs.envs import ENV_PRESETS
+    from hj_envs.metrics import set_volumes
     from safety_filter import (
         SafetyFilterWrapper,
         VectorSafetyFilterWrapper,
@@ -52,11 +53,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     result = verify(vf, 1e-3, 1e-16, 0, progress=False)
     out.update(delta=result.delta, status=result.status, verify_s=time.perf_counter() - t0)
-    x = vf.system.sample_domain(400_000, torch.Generator().manual_seed(3))
-    with torch.no_grad():
-        v = vf.value(x, torch.full((x.shape[0],), vf.system.horizon))
-    out["learned"] = float((v > 0).float().mean())
-    out["certified"] = float((v > result.delta).float().mean()) if result.certified else 0.0
+    vol = set_volumes(vf, delta=result.delta, n_samples=400_000, seed=3)
+    out["learned"] = vol["learned_fraction"]
+    out["certified"] = vol["recovered_fraction"] if result.certified else 0.0
     out["kept"] = out["certified"] / out["learned"] if out["learned"] else None
     print(json.dumps(out), flush=True)
     if result.certified:

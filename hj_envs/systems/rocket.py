@@ -72,7 +72,7 @@ class RocketLanding(ControlAffineSystem):
 
     @property
     def exit_dims(self) -> tuple[int, ...]:
-        return (0, 1) if self.state_constrained else (0, 1, 3, 4, 5)
+        return (0, 1) if self.state_constrained else self.bounded_dims
 
     def target_columns(self, s, ops):
         lx = ops.maximum(ops.abs(s[0]) - self.zone_half_width, s[1] - self.zone_height)
