@@ -8,8 +8,9 @@ For each shipped avoid model (``dubins3d-avoid``, ``multi-vehicle-collision``) i
 native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, row ``i`` reset
 from seed ``seed + i``), runs every row to the end of its first episode under the greedy pursuit
 agent (:func:`safety_filter.vector.vector_pursuit_policy`) bare and behind
-:class:`~safety_filter.VectorSafetyFilterWrapper`: switch mode at margin 0, at the demo's margin
-0.02 and at the derived default margin (``margin=None``: the one-step value change,
+:class:`~safety_filter.VectorSafetyFilterWrapper` at the shipped band's level (``filter_delta``,
+as ``hjr demo`` switches; :func:`safety_filter.band.shipped_band`): switch mode at margin 0, at
+the demo's margin 0.02 and at the derived default margin (``margin=None``: the one-step value change,
 :class:`~safety_filter.filter.SafetyFilter`); smooth mode (default ``hold``) at margin 0.02 and at
 the default margin; barrier mode (default ``gamma``) at margin 0.02 and at the default margin,
 and barrier mode at the default margin for each of ``--gammas``; smooth mode at margin 0.02 for
@@ -49,6 +50,7 @@ sys.path.insert(0, str(ROOT))
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from safety_filter import VectorSafetyFilterWrapper, clopper_pearson_upper  # noqa: E402
+from safety_filter.band import shipped_band  # noqa: E402
 from safety_filter.certificate import write_json_atomic  # noqa: E402
 from safety_filter.filter import SafetyFilter  # noqa: E402
 from safety_filter.pretrained import load_verified  # noqa: E402
@@ -75,6 +77,7 @@ class ExpiredTau0Filter(SafetyFilter):
 def run(name: str, env_id: str, episodes: int, seed: int, gammas: tuple[float, ...] = (),
         holds: tuple[int, ...] = ()) -> dict:
     vf, cert = load_verified(name)
+    band = shipped_band(name, cert, vf)  # the filter switches at the band's level, as hjr demo
 
     def make():
         return gym.make_vec(env_id, num_envs=episodes, vectorization_mode="vector_entry_point")
@@ -101,9 +104,11 @@ def run(name: str, env_id: str, episodes: int, seed: int, gammas: tuple[float, .
                 out["start_value"] = vf.value(x0, vf.system.horizon).double().tolist()
         return out
 
-    rec = {"env_id": env_id, "delta": float(cert["delta"]), "unfiltered": measure(make())}
+    rec = {"env_id": env_id, "delta": float(cert["delta"]),
+           "filter_delta": float(band["filter_delta"]) if band else float(cert["delta"]),
+           "unfiltered": measure(make())}
     for margin in MARGINS:
-        env = VectorSafetyFilterWrapper(make(), vf, cert, margin=margin)
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=margin)
         rec[f"filtered_margin_{margin:g}"] = measure(env)
     for mode, margin, key in (("switch", None, "filtered_default_margin"),
                               ("smooth", 0.02, "smooth_margin_0.02"),
@@ -111,26 +116,27 @@ def run(name: str, env_id: str, episodes: int, seed: int, gammas: tuple[float, .
                               ("barrier", 0.02, "barrier_margin_0.02"),
                               ("barrier", None, "barrier_default_margin")):
         t0 = time.perf_counter()
-        env = VectorSafetyFilterWrapper(make(), vf, cert, margin=margin, mode=mode)
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=margin, mode=mode)
         build = time.perf_counter() - t0
         rec[key] = out = measure(env)
         out.update(mode=mode, margin=env.margin, margin_source=env.margin_source,
                    gamma=env.filter.gamma, hold=env.filter.hold, build_seconds=round(build, 3))
     for gamma in gammas:  # barrier mode's rate, at the default margin
-        env = VectorSafetyFilterWrapper(make(), vf, cert, mode="barrier", gamma=gamma)
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, mode="barrier", gamma=gamma)
         rec[f"barrier_default_margin_gamma_{gamma:g}"] = out = measure(env)
         out.update(mode="barrier", margin=env.margin, gamma=gamma)
     for hold in holds:  # smooth mode's hold, at margin 0.02
-        env = VectorSafetyFilterWrapper(make(), vf, cert, margin=0.02, mode="smooth", hold=hold)
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=0.02, mode="smooth",
+                                        hold=hold)
         rec[f"smooth_margin_0.02_hold_{hold}"] = out = measure(env)
         out.update(mode="smooth", margin=0.02, hold=hold)
-    env = VectorSafetyFilterWrapper(make(), vf, cert, margin=0.02)
+    env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=0.02)
     env.filter.__class__ = ExpiredTau0Filter
     rec["expired_plan_tau0_margin_0.02"] = out = measure(env)
     out.update(mode="switch", margin=0.02, expired_plan_tau=0.0)
     starts = sample_certified_starts(vf, cert, episodes, seed)
     for mode in ("switch", "smooth"):
-        env = VectorSafetyFilterWrapper(make(), vf, cert, margin=0.02, mode=mode)
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=0.02, mode=mode)
         rec[f"certified_starts_{mode}_margin_0.02"] = out = measure(env, {"state": starts})
         out.update(mode=mode, margin=0.02, starts="sample_certified_starts(seed=seed)")
     rec["certified_starts_unfiltered"] = measure(make(), {"state": starts})

@@ -16,6 +16,17 @@ if it saw at most ``k`` failures, else its ``(k+1)``-th largest failing value) i
 ``delta_hat`` when at most ``c_max`` of its samples lie between the level and ``g``. A confirming
 test that is not accepted raises the level to its largest failing value and the pilots resume.
 Only confirming tests can end the run, and each is counted in the union bound over ``M``.
+
+Robust runs (``k > 0``, sampling and discarding). Raising ``L`` to the *largest* failing value
+throws away the ``k`` failures the final test may keep: the run ends where a test is clean, as
+with ``k = 0``. Instead a test of ``n`` samples proposes the level that leaves
+``j = floor(k n / (2 N))`` of its failures above it (:func:`proposal_rank`; the ``(j + 1)``-th
+most extreme failing value), so that a full test of ``N`` fresh samples there expects about
+``k / 2`` failures, well inside the ``k`` it may keep (the fluctuation of a count near ``k / 2`` is
+about ``sqrt(k / 2)``). A pilot with at most ``j`` failures counts as clean; focused pilots, which
+look for a clean band at the top of the set, are skipped when ``j > 0``. The proposals are only
+proposals: every test that can end the run draws fresh samples at a level fixed before it, so the
+union bound over ``M`` is unchanged. With ``k = 0``, ``j = 0`` and both methods are as published.
 """
 
 from __future__ import annotations
@@ -28,7 +39,7 @@ from safety_filter.sampling import MIN_ACCEPTANCE, EmptyLevelSetError
 from safety_filter.scenario import ConfirmPlan
 from safety_filter.shards import shard_tasks
 
-__all__ = ["AlgorithmOutcome", "TestContext", "run_paper", "run_pilot"]
+__all__ = ["AlgorithmOutcome", "TestContext", "proposal_rank", "run_paper", "run_pilot"]
 
 #: spawn-key tag of the pilot method's tests (the paper method's keys are ``(iteration, shard)``)
 PILOT_KEY = 100
@@ -96,9 +107,22 @@ def _empty_record(index: int, level: float, t0: float) -> dict:
             "seconds": time.perf_counter() - t0}
 
 
-def _extreme(ctx: TestContext, outs) -> float:
-    ext = [o.extreme_failing_value for o in outs if o.extreme_failing_value is not None]
-    return max(ext) if _avoid(ctx) else min(ext)
+def _extreme(ctx: TestContext, outs, rank: int = 0) -> float:
+    """The ``(rank + 1)``-th most extreme failing value of a test (avoid: largest); the test must
+    have kept at least ``rank + 1`` failing values per shard (``extremes``) when ``rank > 0``."""
+    if rank == 0:
+        ext = [o.extreme_failing_value for o in outs if o.extreme_failing_value is not None]
+        return max(ext) if _avoid(ctx) else min(ext)
+    return _merged([o.failing_values for o in outs], rank + 1, largest=_avoid(ctx))[rank]
+
+
+def proposal_rank(k: int, n: int, n_final: int) -> int:
+    """``j = floor(k n / (2 N))``: failures a test of ``n`` samples leaves above the level it
+    proposes, so that ``N = n_final`` fresh samples there expect about ``k / 2`` (module
+    docstring). 0 when ``k = 0``: the published rule, the largest failing value."""
+    if k < 0 or n < 0 or n_final < 1:
+        raise ValueError(f"proposal_rank: need k, n >= 0 and n_final >= 1, got {k}, {n}, {n_final}")
+    return (int(k) * int(n)) // (2 * int(n_final))
 
 
 def _report(ctx: TestContext, kind: str, rec: dict) -> None:
@@ -120,10 +144,11 @@ def run_paper(ctx: TestContext, n: int, k: int, max_iterations: int,
     level = start_level(ctx.vf.system.mode) if level is None else float(level)
     history: list[dict] = []
     status, converged, final_failures, last = "not_converged", False, None, None
+    j = proposal_rank(k, n, n)
     for i in range(int(max_iterations)):
         t0 = time.perf_counter()
         try:
-            rec, outs = _test(ctx, i, n, level, (i,), "iteration")
+            rec, outs = _test(ctx, i, n, level, (i,), "iteration", extremes=j + 1 if j else 0)
         except EmptyLevelSetError:
             status = "empty"
             history.append(_empty_record(i, level, t0))
@@ -134,7 +159,7 @@ def run_paper(ctx: TestContext, n: int, k: int, max_iterations: int,
         if rec["failures"] <= k:
             status, converged, final_failures = "converged", True, rec["failures"]
             break
-        level = _extreme(ctx, outs)
+        level = _extreme(ctx, outs, j)
         rec["next_delta"] = level
     return AlgorithmOutcome(level, status, converged, final_failures, history, last)
 
@@ -177,6 +202,9 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
     level = start_level(ctx.vf.system.mode) if level is None else float(level)
     k, c_max = plan.robust_k, plan.max_between
     n_p = int(pilot_samples)
+    j_p, j_c = proposal_rank(k, n_p, plan.n), proposal_rank(k, plan.n, plan.n)
+    if j_p > 0:
+        focus = 0.0  # the pilots tolerate failures: no search for a clean band at the top
     history: list[dict] = []
     status, converged, final_failures, last, confirm = "not_converged", False, None, None, None
     index, confirms = 0, 0
@@ -185,15 +213,15 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
         nonlocal index, level
         n = n_p if width is None else max(1, math.ceil(n_p / 4))
         rec, outs = _test(ctx, index, n, level, (PILOT_KEY, index), kind, edges=edges,
-                          width=width)
+                          width=width, extremes=j_p + 1 if j_p else 0)
         rec["test"] = kind
         if width is not None:
             rec["width"] = width
         history.append(rec)
         _report(ctx, kind, rec)
         index += 1
-        if rec["failures"]:
-            level = _extreme(ctx, outs)
+        if rec["failures"] > j_p:
+            level = _extreme(ctx, outs, j_p)
             rec["next_delta"] = level
         return rec, outs
 
@@ -204,7 +232,7 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
             for _ in range(int(max_pilots)):  # uniform pilots: propose a level, never evidence
                 t0 = time.perf_counter()
                 rec, outs = pilot("pilot", None, edges=n_p if focus > 0 else 0)
-                if rec["failures"] == 0:
+                if rec["failures"] <= j_p:
                     break
             width = (_focus_width(ctx, rec, outs, level, focus)
                      if focus > 0 and rec is not None and rec["failures"] == 0 else None)
@@ -248,7 +276,7 @@ def run_pilot(ctx: TestContext, plan: ConfirmPlan, pilot_samples: int, max_pilot
         if accepted:
             status, converged, final_failures, level = "converged", True, f, g
             break
-        level = _extreme(ctx, outs)
+        level = _extreme(ctx, outs, j_c)
         rec["next_delta"] = level
     out = AlgorithmOutcome(level, status, converged, final_failures, history, last, confirm)
     out.extra = {"confirms": confirms,

@@ -60,7 +60,8 @@ from safety_filter.scenario import (
 )
 
 __all__ = ["BAND_SCHEMA", "attach_band", "band_path", "band_width", "certify_band", "env_for",
-           "filter_level", "load_band", "shipped_band", "step_value_change", "write_band"]
+           "filter_level", "load_band", "shipped_band", "shipped_band_for", "step_value_change",
+           "write_band"]
 
 BAND_SCHEMA = "hjr-band-certificate"
 BAND_SCHEMA_VERSION = 1
@@ -227,12 +228,17 @@ def filter_level(certificate: Any, band: Any = None) -> float | None:
     """The band-specific level the filter should switch at, or None (use delta-hat).
 
     ``band``: a band dict, a band file (:func:`load_band`), or None to take the certificate's own
-    ``band`` field (a :class:`VerificationResult` or certificate dict) when it has one."""
+    ``band`` field (a :class:`VerificationResult` or certificate dict) when it has one, else the
+    shipped band file bound to the certificate (:func:`shipped_band_for`: a shipped model's
+    certificate, e.g. from ``load_verified``, switches at its band's level by default)."""
     if band is None:
         if isinstance(certificate, (str, os.PathLike)):
             certificate = json.loads(Path(certificate).read_text())
         band = (certificate.get("band") if isinstance(certificate, Mapping)
                 else getattr(certificate, "band", None))
+        if not band and isinstance(certificate, Mapping):
+            shipped = shipped_band_for(certificate)
+            band = shipped["band"] if shipped else None
     elif isinstance(band, (str, os.PathLike)):
         band = load_band(band)["band"]
     elif isinstance(band, Mapping) and band.get("schema") == BAND_SCHEMA:
@@ -256,6 +262,24 @@ def shipped_band(name: str, certificate: Mapping | None = None, vf=None) -> dict
 
     p = band_path(certificate_path(name))
     return load_band(p, certificate, vf) if p.is_file() else None
+
+
+def shipped_band_for(certificate: Mapping) -> dict | None:
+    """The shipped band file bound to ``certificate`` (a certificate dict: the band file whose
+    ``certificate_digest`` is its integrity digest, checked by :func:`load_band`), or None."""
+    from safety_filter.pretrained import CERTIFICATE_DIR  # noqa: PLC0415
+
+    digest = (certificate.get("integrity") or {}).get("digest")
+    if not digest:
+        return None
+    for path in sorted(Path(CERTIFICATE_DIR).glob("*.band.json")):
+        try:
+            raw = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(raw, dict) and raw.get("certificate_digest") == digest:
+            return load_band(path, certificate)
+    return None
 
 
 def write_band(path: str | os.PathLike, certificate: Mapping, band: Mapping) -> dict:

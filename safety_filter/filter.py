@@ -1,6 +1,6 @@
 """The batched safety-filter core: the switching rule of
 :class:`~safety_filter.wrapper.SafetyFilterWrapper` on ``B`` rows at once, with no Gymnasium in it,
-and beside it a smooth mode (the smallest passing correction where switching would act) and a
+and beside it a smooth mode (the smallest passing correction, acting a few steps early) and a
 barrier mode (control-barrier-function projection) (:class:`SafetyFilter`).
 
 The switching rule (``mode="switch"``; with an explicit ``margin`` bit for bit the single
@@ -73,7 +73,9 @@ MODES = ("switch", "smooth", "barrier")
 #: smooth mode's re-linearisations of the one-step look-ahead value (:class:`SafetyFilter`)
 SMOOTH_ITERATIONS = 3
 #: smooth mode's default hold: agent steps after a correction that must pass too
-SMOOTH_HOLD = 3
+SMOOTH_HOLD = 6
+#: smooth mode's default anticipation: agent steps ahead, after the look-ahead, that must pass too
+SMOOTH_ANTICIPATE = 2
 #: smooth mode aims this far (relative to ``max(|level|, 1)``) inside the pass test's level
 SMOOTH_SLACK = 1e-4
 #: samples of the recovered set behind the derived default margin (:meth:`SafetyFilter.default_margin`)
@@ -209,18 +211,23 @@ class SafetyFilter:
     that passed (with the certificate's probability, by volume, up to the env's step being
     coarser than the verification's; see :mod:`safety_filter.wrapper`).
 
-    **smooth** (``mode="smooth", hold=3``): switch mode with the backup replaced by a smaller
-    correction where one exists. Rows whose agent action passes the look-ahead check keep it
-    (exactly the rows switch mode keeps). On the rows switch mode acts on, with ``a0`` the clipped
-    agent action and ``a_b`` switch mode's backup action (same plan, same ``tau``):
+    **smooth** (``mode="smooth", anticipate=2, hold=6``): switch mode that acts a little earlier
+    and replaces the backup by a smaller correction where one exists. With ``a0`` the clipped
+    agent action:
 
-    * the correction is the smallest change of ``a0`` whose look-ahead passes, and after which
+    * anticipation: a row is acted on where switch mode acts (its one-step look-ahead fails) and
+      also where ``a0``, held for ``anticipate`` more steps after the look-ahead, fails the pass
+      test at one of them: ``V(x_j, T) <= delta + margin`` for ``x_1 = Phi(x, u(a0))``,
+      ``x_{j+1} = Phi(x_j, u(a0))``, ``j = 2 .. anticipate + 1`` (reach: ``V(x_j, tau' - (j - 1)
+      dt) >= delta - margin``), one batched value query per step. Rows it leaves alone keep the
+      agent's action exactly (they pass the one-step check too). With ``anticipate = 0`` it acts
+      on exactly switch mode's rows.
+    * on the rows acted on, with ``a_b`` switch mode's backup action (same plan, same ``tau``),
+      the correction is the smallest change of ``a0`` whose look-ahead passes, and after which
       the agent's own action ``a0``, held for ``hold`` more steps, passes too:
       ``V(x_j, T) > delta + margin`` for ``x_1 = Phi(x, u(a))``, ``x_{j+1} = Phi(x_j, u(a0))``,
       ``j = 1 .. hold + 1`` (reach: ``V(x_j, tau' - (j - 1) dt) < delta - margin``). The hold
-      keeps a correction from leaving the state where the agent's next action fails again at once
-      (with ``hold = 0`` the corrections ride the boundary and change more steps: 61,530 against
-      switch mode's 57,251 on the Dubins3D demo; ``hold >= 3`` gives 57,251).
+      keeps a correction from leaving the state where the agent's next action fails again at once.
     * it is found by linearising the step closest to failing in the action,
       ``V(x_j(a)) ~ V(x_j(a_k)) + g . (a - a_k)`` (``g`` by autograd through the env's integrator
       times the network's gradient, :meth:`hold_value_gradient`), and projecting ``a0`` exactly
@@ -231,20 +238,24 @@ class SafetyFilter:
       passes and ``||a - a0|| <= ||a_b - a0||``; then the row's plan is dropped (as when the
       agent's action passes: the next state is inside ``{V > delta + margin}``, a valid start for
       a later plan). Otherwise the row gets ``a_b`` with switch mode's plan
-      (``FilterInfo.fallback``).
+      (``FilterInfo.fallback``); a row acted on by anticipation alone starts (or continues) its
+      plan exactly as a failing row would.
 
-    What smooth mode guarantees (by construction, tested row by row against switch mode): on the
-    same states, actions and plans it changes exactly the actions switch mode changes, by no
-    more than switch mode (``||applied - agent||``), and every applied action passes the same
-    look-ahead check or is the verified backup plan, so it keeps switch mode's guarantee. It does
-    not promise fewer changed steps along a trajectory: those depend on where each filter leaves
-    the state. On the 4,096-episode Dubins3D demo (margin 0.02) it changed 57,251 steps, as many
-    as switch mode, 3,643 of them by a correction instead of the backup, with mean change 1.729
-    per changed step (switch 1.787) and total change 99,014 (switch 102,321)
-    (``benchmarks/results/vector_filter_demo.json``). For that agent most changed steps are
-    forced: from the first failing step of a head-on approach only the full turn passes, so the
-    count is set by when the filter first acts; acting earlier (barrier mode, any ``gamma``, or a
-    larger margin) changed more steps, not fewer.
+    What smooth mode guarantees (tested row by row against switch mode and an explicit roll of the
+    held action): every applied action either passes the same look-ahead check as switch mode or
+    is the verified backup plan, so it keeps switch mode's guarantee; where it acts on switch
+    mode's rows only (``anticipate = 0``) it changes exactly those actions, by no more than switch
+    mode. Why act early: the greedy Dubins3D demo agent drives head-on at the obstacle, and by the
+    step switch mode first acts, the state is deep enough in the band below ``delta + margin``
+    that the agent's action keeps failing for about a dozen steps of backup; acting one or two
+    steps earlier shortens those runs by more than the steps it adds. On 4,096 episodes (margin
+    0.02, the band's level; ``benchmarks/vector_filter_demo.py``) smooth mode changed 53,563
+    steps against switch mode's 57,313, with total change 92,434 against 102,454 (1.726 per
+    changed step against 1.788, 0.415 per step against 0.443), and no collision in either. Acting
+    early by itself (the backup on the anticipated rows, no corrections) changed 53,542 steps by
+    1.791 each; corrections without anticipation changed 57,313 steps, as many as switch mode
+    (``hold = 3``: the corrections fell on the last step of each run of backups); smaller holds
+    with anticipation ride the boundary and change more steps (``hold = 3``: 60,093).
 
     **barrier** (``mode="barrier", gamma=...``): the smallest change of the (clipped) agent action
     ``a0`` that keeps a control-barrier-function condition on the learned ``V``, then the switching
@@ -308,6 +319,9 @@ class SafetyFilter:
             ``DEFAULT_GAMMA_DT / dt``. Larger: the filter acts later, closer to the boundary.
         hold: smooth mode only (integer ``>= 0``, default ``SMOOTH_HOLD``): the agent steps after
             a correction whose look-ahead must pass as well.
+        anticipate: smooth mode only (integer ``>= 0``, default ``SMOOTH_ANTICIPATE``): the agent
+            steps after the look-ahead, with its action held, that must pass too for the row to
+            be left alone; 0: act exactly where switch mode acts.
         margin_samples, margin_seed: the derived margin's sample count and seed.
     """
 
@@ -315,6 +329,7 @@ class SafetyFilter:
                  margin: float | None = None, mode: str = "switch", *, dt: float,
                  integrator: str = "rk4", substeps: int = 1, band: Any = None,
                  gamma: float | None = None, hold: int | None = None,
+                 anticipate: int | None = None,
                  margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -334,6 +349,10 @@ class SafetyFilter:
             raise ValueError(f"hold applies to mode='smooth' only (mode is {mode!r})")
         if hold is not None and (int(hold) != hold or hold < 0):
             raise ValueError(f"hold must be an integer >= 0, got {hold}")
+        if anticipate is not None and mode != "smooth":
+            raise ValueError(f"anticipate applies to mode='smooth' only (mode is {mode!r})")
+        if anticipate is not None and (int(anticipate) != anticipate or anticipate < 0):
+            raise ValueError(f"anticipate must be an integer >= 0, got {anticipate}")
         self.value_function = value_function
         self.system: ControlAffineSystem = value_function.system
         if mode != "switch" and type(self.system.control_set).__name__ != "Box":
@@ -345,6 +364,8 @@ class SafetyFilter:
         self.dt, self.substeps, self.integrator = float(dt), int(substeps), integrator
         self.hold = (None if mode != "smooth" else int(hold) if hold is not None
                      else SMOOTH_HOLD)
+        self.anticipate = (None if mode != "smooth" else int(anticipate)
+                           if anticipate is not None else SMOOTH_ANTICIPATE)
         self.gamma = (None if mode != "barrier" else
                       float(gamma) if gamma is not None else DEFAULT_GAMMA_DT / self.dt)
         self._integrate = INTEGRATORS[integrator]
@@ -379,6 +400,7 @@ class SafetyFilter:
     def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
                 margin: float | None = None, mode: str = "switch", band: Any = None, *,
                 gamma: float | None = None, hold: int | None = None,
+                anticipate: int | None = None,
                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0) -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
@@ -390,7 +412,8 @@ class SafetyFilter:
         require_env_system("value function", value_function.system, base.system)
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
-                   hold=hold, margin_samples=margin_samples, margin_seed=margin_seed)
+                   hold=hold, anticipate=anticipate, margin_samples=margin_samples,
+                   margin_seed=margin_seed)
 
     # ------------------------------------------------------------------ pieces
     def control_of(self, actions: torch.Tensor) -> torch.Tensor:
@@ -607,13 +630,37 @@ class SafetyFilter:
         (g,) = torch.autograd.grad(xs, av, grad_outputs=outs)
         return v, worst, g
 
+    def _anticipated(self, nxt: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float
+                     ) -> torch.Tensor:
+        """``[B]`` bool: rows whose agent action ``a``, held for ``anticipate`` more steps after
+        the look-ahead state ``nxt`` (``[B, n]``), fails the pass test at one of them (avoid
+        ``V(x_j, T) <= delta + margin``; reach ``V(x_j, tau' - (j - 1) dt) >= delta - margin``,
+        ``j = 2 .. anticipate + 1``): one value query of ``B`` rows per step."""
+        out = torch.zeros(nxt.shape[0], dtype=torch.bool, device=nxt.device)
+        if not self.anticipate:
+            return out
+        horizon = float(self.system.horizon)
+        u = self.control_of(a)
+        x = nxt
+        with torch.no_grad():
+            for j in range(1, int(self.anticipate) + 1):
+                x = self.lookahead(x, u)
+                if self.system.mode == "avoid":
+                    tj: torch.Tensor | float = tau_next
+                else:
+                    tj = (torch.as_tensor(tau_next, dtype=torch.float64) - j * self.dt).clamp(
+                        0.0, horizon)
+                out |= ~self.passes(self.value_function.value(x.to(torch.float32), tj))
+        return out
+
     def _filter_smooth(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
                        t_left: torch.Tensor | None, elapsed: torch.Tensor
                        ) -> tuple[torch.Tensor, FilterInfo]:
         nxt = self.lookahead(states, self.control_of(a))
         with torch.no_grad():
             value = self.value_function.value(nxt.to(torch.float32), tau_next)
-        fail = ~self.passes(value)  # exactly the rows switch mode acts on
+        fail = ~self.passes(value)  # the rows switch mode acts on
+        fail = fail | self._anticipated(nxt, a, tau_next)
         applied = a.clone()
         rows, started, tau, backup_tau, new_elapsed, restarted, expired = self._backup_plan(
             fail, elapsed, t_left, states)

@@ -55,11 +55,12 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         value_function, certificate, band: as for
             :class:`~safety_filter.wrapper.SafetyFilterWrapper`; a certificate of another model
             is refused.
-        margin, mode, gamma, hold: see :class:`~safety_filter.filter.SafetyFilter`
+        margin, mode, gamma, hold, anticipate: see :class:`~safety_filter.filter.SafetyFilter`
             (``margin=None``, the default, derives the margin from the system and the env's
             step; ``self.margin_source`` says where it came from; ``mode="smooth"`` replaces
             the backup by the smallest passing correction where one exists, ``hold`` its agent
-            steps; ``mode="barrier"`` projects onto a barrier condition, ``gamma`` its rate).
+            steps, and acts ``anticipate`` steps early; ``mode="barrier"`` projects onto a
+            barrier condition, ``gamma`` its rate).
 
     ``step(actions [N, m])`` returns the env's step with ``infos`` extended by arrays
     ``filter_active [N]`` (bool: the filter changed the action), ``filter_fallback [N]``
@@ -79,11 +80,12 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
                  margin: float | None = None, band: Any = None, mode: str = "switch", *,
-                 gamma: float | None = None, hold: int | None = None):
+                 gamma: float | None = None, hold: int | None = None,
+                 anticipate: int | None = None):
         base = _check_vector_env(env)
         super().__init__(env)
         self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
-                                           gamma=gamma, hold=hold)
+                                           gamma=gamma, hold=hold, anticipate=anticipate)
         self.margin_source = self.filter.margin_source
         self.value_function = value_function
         self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta

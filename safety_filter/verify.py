@@ -154,7 +154,10 @@ def verify(
         exact_n: paper method: size ``N`` by the exact binomial tail (with union over
             ``max_iterations``) instead of the paper's ``(2/eps)(ln(1/beta) + 1)``. The pilot
             method always uses the exact tail.
-        robust_k: accept up to ``k`` failures in the final sample (``N`` from the binomial tail).
+        robust_k: accept up to ``k`` failures in the final sample (``N`` from the binomial tail;
+            sampling and discarding). Levels are then proposed so that the final test expects
+            about ``k / 2`` failures (:func:`safety_filter.algorithm.proposal_rank`) rather than
+            none, which is what lets the discards keep more of the set.
         max_iterations: ``M``, the tests that may end the run and so enter the union bound:
             iterations (paper, default 20) or confirming tests (pilot, default 8; pilots are not
             counted, they cannot end the run).

@@ -64,14 +64,17 @@ class SafetyFilterWrapper(gym.Wrapper):
             action to pass (value units; default 0; None: the core's derived margin,
             :meth:`~safety_filter.filter.SafetyFilter.default_margin`).
         band: a band certificate (:mod:`safety_filter.band`: a band dict or a band file), or
-            None to use the certificate's own ``band`` field when it has one, or False to ignore
-            bands. When the band failed more often than its epsilon, its certificate raised the
-            level inside the band; the filter then switches at that band-specific level
+            None to use the certificate's own ``band`` field when it has one, else the shipped
+            band file bound to it (a shipped model's certificate;
+            :func:`safety_filter.band.shipped_band_for`), or False to ignore bands. When the
+            band failed more often than its epsilon, its certificate raised the level inside
+            the band; the filter then switches at that band-specific level
             (``self.delta``; ``self.certified_delta`` keeps delta-hat), so its plans start in a
             band that showed at most ``k`` failures in ``N_b`` samples.
         filter_kwargs: further options of the core,
             :meth:`SafetyFilter.for_env <safety_filter.filter.SafetyFilter.for_env>` (``mode``,
-            ``hold``, ``gamma``, ``margin_samples``, ...), passed through unchanged.
+            ``hold``, ``anticipate``, ``gamma``, ``margin_samples``, ...), passed through
+            unchanged.
 
         float_path: in ``"switch"`` mode, run the look-ahead on Python floats (the env's own
             integrator) instead of the core's tensors: the same decisions, values and actions

@@ -134,6 +134,7 @@ def test_filter_switches_at_the_band_level():
     import gymnasium as gym
 
     from safety_filter import SafetyFilterWrapper
+    from safety_filter.band import shipped_band, shipped_band_for
     from safety_filter.pretrained import load_verified
 
     vf, cert = load_verified("dubins3d-avoid")
@@ -141,8 +142,13 @@ def test_filter_switches_at_the_band_level():
     env = SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert,
                               band={"filter_delta": d + 0.05})
     assert env.delta == d + 0.05 and env.certified_delta == d and env.band_delta == d + 0.05
-    plain = SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert)
+    plain = SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert, band=False)
     assert plain.delta == d and plain.band_delta is None
+    # by default a shipped certificate switches at its shipped band file's level
+    shipped = shipped_band("dubins3d-avoid", cert, vf)["band"]["filter_delta"]
+    default = SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert)
+    assert shipped > d and default.delta == default.band_delta == shipped
+    assert shipped_band_for(dict(cert, integrity={"digest": "0" * 64})) is None
     with pytest.raises(ValueError, match="outside the certified level"):
         SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert,
                             band={"filter_delta": d - 0.05})

@@ -91,17 +91,19 @@ def _band_states(vf, n=512, seed=0, lo=0.03, hi=0.4, pool=4096):
 
 @pytest.mark.parametrize("plans, hold", [(False, 0), (True, 0), (False, 3), (True, 3)])
 def test_smooth_changes_only_where_switch_does_and_never_more(avoid_model, plans, hold):
-    """Smooth mode's guarantees, on the same states, actions and plans as switch mode: it changes
-    exactly the rows switch mode changes (the same pass test on the agent's action), by no more
-    than switch mode (``||applied - agent||``, row by row); a row it corrects passes the look-ahead
-    check (and drops its plan, as a passing action does); a row it does not correct gets switch
-    mode's backup action bit for bit, with switch mode's plan."""
+    """Smooth mode's guarantees without anticipation, on the same states, actions and plans as
+    switch mode: it changes exactly the rows switch mode changes (the same pass test on the
+    agent's action), by no more than switch mode (``||applied - agent||``, row by row); a row it
+    corrects passes the look-ahead check (and drops its plan, as a passing action does); a row it
+    does not correct gets switch mode's backup action bit for bit, with switch mode's plan."""
     vf, cert = avoid_model
     venv = _venv(1)
-    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", hold=hold)
+    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", hold=hold,
+                                  anticipate=0)
     switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
-    assert smooth.hold == hold and switch.hold is None
-    assert SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth").hold == 3
+    assert smooth.hold == hold and switch.hold is None and switch.anticipate is None
+    default = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth")
+    assert (default.hold, default.anticipate) == (6, 2)
     x, a = _band_states(vf, lo=0.0, hi=0.05, pool=16384)
     rng = np.random.default_rng(1)
     elapsed = None
@@ -130,9 +132,57 @@ def test_smooth_changes_only_where_switch_does_and_never_more(avoid_model, plans
     assert torch.equal(info.backup_tau[fb], sw_info.backup_tau[fb])
 
 
+@pytest.mark.parametrize("plans", [False, True])
+def test_anticipation_acts_where_the_held_action_fails_and_keeps_the_guarantee(avoid_model, plans):
+    """With ``anticipate = 2`` smooth mode acts on switch mode's rows and, besides, exactly on the
+    rows whose agent action, held for 2 more steps after the look-ahead, fails the pass test
+    (checked by stepping the held action explicitly); every action it applies either passes the
+    look-ahead check or is the backup plan's action bit for bit (switch mode's guarantee)."""
+    vf, cert = avoid_model
+    venv = _venv(1)
+    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", anticipate=2)
+    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
+    x, a = _band_states(vf, lo=0.0, hi=0.2, pool=16384)
+    rng = np.random.default_rng(2)
+    elapsed = None
+    if plans:
+        elapsed = torch.tensor(np.where(rng.random(x.shape[0]) < 0.5, np.nan,
+                                        rng.uniform(0, 1.3, x.shape[0])))
+    sm, info = smooth.filter(x, a, None, elapsed)
+    sw, sw_info = switch.filter(x, a, None, elapsed)
+    u = switch.control_of(a)
+    held, x_j = [], x
+    for _ in range(3):
+        x_j = switch.lookahead(x_j, u)
+        with torch.no_grad():
+            held.append(switch.passes(vf.value(x_j.float(), vf.system.horizon)))
+    held_fails = ~torch.stack(held, -1).all(-1)
+    assert torch.equal(info.active, sw_info.active | held_fails)
+    early = info.active & ~sw_info.active
+    assert int(early.sum()) > 10 and int(sw_info.active.sum()) > 10
+    keep = ~info.active
+    assert torch.equal(sm[keep], a[keep])
+    with torch.no_grad():
+        v = vf.value(smooth.lookahead(x, smooth.control_of(sm)).float(), vf.system.horizon)
+    corrected = info.active & ~info.fallback
+    assert int(corrected.sum()) > 0 and bool(smooth.passes(v[corrected]).all())
+    fb = torch.nonzero(info.fallback).flatten()
+    started = torch.zeros(x.shape[0], dtype=torch.float64) if elapsed is None else \
+        torch.where(torch.isnan(elapsed), torch.zeros_like(elapsed), elapsed)
+    assert bool(torch.isfinite(info.backup_tau[fb]).all())
+    same_plan = sw_info.active[fb]  # rows switch mode also backs up: its plan, bit for bit
+    assert torch.equal(sm[fb][same_plan], sw[fb][same_plan])
+    new = fb[~same_plan]  # rows only anticipation backs up: a plan from s = 0 (or its own s)
+    tau = (vf.system.horizon - started[new]).clamp(min=0.0)
+    fresh = ~switch.plan_expired(started[new])
+    assert torch.equal(sm[new][fresh], switch.safe_action(x[new][fresh], tau[fresh]))
+
+
 def test_smooth_mode_on_the_demo_agent(avoid_model):
     """256 greedy Dubins3D episodes at margin 0.02: no collision in either mode; smooth mode
-    corrects some steps instead of running the backup, and its total change is no larger."""
+    (default ``anticipate = 2, hold = 6``) corrects some steps instead of running the backup,
+    changes fewer steps than switch mode and changes them by less, in total and per changed step
+    (issue 9, acceptance 3; 4,096 episodes: ``benchmarks/vector_filter_demo.py``)."""
     vf, cert = avoid_model
     out = {}
     for mode in ("switch", "smooth"):
@@ -142,7 +192,8 @@ def test_smooth_mode_on_the_demo_agent(avoid_model):
     assert sw["failures"] == 0 and sm["failures"] == 0, (sw["failures"], sm["failures"])
     assert sw["fallbacks"] == sw["interventions"] > 0
     assert 0 < sm["fallbacks"] < sm["interventions"]  # corrections as well as fallbacks
-    assert sm["change_sum"] <= sw["change_sum"], (sm, sw)
+    assert sm["interventions"] < sw["interventions"], (sm, sw)
+    assert sm["change_sum"] < sw["change_sum"], (sm, sw)
     assert sm["mean_change_when_changed"] < sw["mean_change_when_changed"], (sm, sw)
 
 
@@ -219,6 +270,11 @@ def test_smooth_and_gamma_errors(avoid_model):
         with pytest.raises(ValueError, match="hold must be an integer >= 0"):
             SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, hold=bad)
     assert SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, hold=0).hold == 0
+    with pytest.raises(ValueError, match="anticipate applies to mode='smooth' only"):
+        SafetyFilter(vf, cert, 0.0, "switch", dt=0.05, anticipate=1)
+    for bad in (-1, 0.5):
+        with pytest.raises(ValueError, match="anticipate must be an integer >= 0"):
+            SafetyFilter(vf, cert, 0.0, "smooth", dt=0.05, anticipate=bad)
 
 
 # ---------------------------------------------------------------------- default margin

@@ -242,3 +242,14 @@ def test_failed_dt_check_is_recorded_and_flagged():
     assert d["dt"] == 1.0 and d["half_dt"] == 0.5 and d["changed"] > 0 and not d["passed"]
     assert "WARNING: the dt check failed" in res.guarantee
     assert res.to_dict()["dt_check"]["passed"] is False
+
+
+def test_proposal_rank_leaves_half_the_discards_for_the_final_test():
+    from safety_filter.algorithm import proposal_rank
+
+    assert proposal_rank(0, 10_000, 500) == 0  # k = 0: the published rule, the largest failure
+    assert proposal_rank(100, 213_280, 213_280) == 50  # a full test: k / 2
+    assert proposal_rank(100, 13_330, 213_280) == 3  # a pilot of N / 16: 3.125 failures
+    assert proposal_rank(5, 64, 272) == 0  # too small a pilot to resolve k / 2
+    with pytest.raises(ValueError):
+        proposal_rank(1, 10, 0)

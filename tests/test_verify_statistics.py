@@ -94,3 +94,45 @@ def test_the_harness_catches_an_unsound_certificate(vf):
         assert out.converged
         exceed += _violation(out.level) > EPS
     assert exceed > _allowed(RUNS, BETA), exceed
+
+
+ROBUST_K = 20
+
+
+@pytest.mark.parametrize("method,extra", [("paper", {}), ("pilot", {"pilot_samples": 256})])
+def test_robust_k_uses_its_discards_and_stays_sound(vf, method, extra):
+    """With k = 20 discards the proposals leave about k / 2 failures above the level
+    (``proposal_rank``), so the certified set keeps clearly more than at k = 0 (a median level at
+    least 0.005 lower: the old rule, raise to the largest failure, ended where k = 0 ends), and
+    over 400 runs its true violation still exceeds epsilon no more often than beta allows."""
+    import statistics
+
+    allowed = _allowed(RUNS, BETA)
+    exceed, robust = 0, []
+    for seed in range(RUNS):
+        res = verify(vf, EPS, BETA, seed=seed, method=method, robust_k=ROBUST_K, **extra, **KW)
+        assert res.certified and res.confidence_bound <= BETA and res.final_failures <= ROBUST_K
+        exceed += _violation(res.delta) > EPS
+        robust.append(res.delta)
+    plain = [verify(vf, EPS, BETA, seed=seed, method=method, **extra, **KW).delta
+             for seed in range(100)]
+    assert exceed <= allowed, (method, exceed, allowed)
+    assert statistics.median(robust) < statistics.median(plain) - 0.005
+
+
+def test_the_harness_catches_discards_without_their_sample_count(vf):
+    """Keeping k = 20 failures in a test sized for k = 0 (N = 160) is unsound: the same harness
+    sees far more exceedances than the allowance."""
+    import torch
+
+    from safety_filter.algorithm import TestContext, run_paper
+    from safety_filter.executors import local_executor
+
+    exceed = 0
+    for seed in range(RUNS):
+        ctx = TestContext(vf, local_executor, KW["rollout_config"], seed, 256, torch.float32,
+                          "cpu")
+        out = run_paper(ctx, n=160, k=ROBUST_K, max_iterations=20)
+        assert out.converged
+        exceed += _violation(out.level) > EPS
+    assert exceed > _allowed(RUNS, BETA), exceed
