@@ -16,8 +16,10 @@ the default margin; barrier mode (default ``gamma``) at margin 0.02 and at the d
 and barrier mode at the default margin for each of ``--gammas``; smooth mode at margin 0.02 for
 each of ``--holds``; switch mode at margin 0.02 with
 the rule before plan restarts for plans that ran out outside the certified set (``tau = 0``, the
-optimal control of ``l``; key ``expired_plan_tau0_margin_0.02``); and switch and smooth mode at
-margin 0.02 from ``--episodes`` starts sampled uniformly on the certified set
+optimal control of ``l``; key ``expired_plan_tau0_margin_0.02``); switch and smooth mode at margin
+0.02 with plan checks (``plan_check=2``: each new backup plan simulated for two horizons, rows
+whose plan fails rescued; keys ``*_plan_check_2``); and switch and smooth mode at margin 0.02,
+without and with plan checks, from ``--episodes`` starts sampled uniformly on the certified set
 (:func:`safety_filter.starts.sample_certified_starts`, seed ``seed``; keys ``certified_starts_*``).
 
 It records collisions (episodes with ``cost > 0`` on some step), successes, changed row-steps
@@ -105,7 +107,7 @@ def run(name: str, env_id: str, episodes: int, seed: int, gammas: tuple[float, .
         return out
 
     rec = {"env_id": env_id, "delta": float(cert["delta"]),
-           "filter_delta": float(band["filter_delta"]) if band else float(cert["delta"]),
+           "filter_delta": float(band["band"]["filter_delta"]) if band else float(cert["delta"]),
            "unfiltered": measure(make())}
     for margin in MARGINS:
         env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=margin)
@@ -134,11 +136,23 @@ def run(name: str, env_id: str, episodes: int, seed: int, gammas: tuple[float, .
     env.filter.__class__ = ExpiredTau0Filter
     rec["expired_plan_tau0_margin_0.02"] = out = measure(env)
     out.update(mode="switch", margin=0.02, expired_plan_tau=0.0)
+    for mode in ("switch", "smooth"):  # plan checks: each new plan simulated for 2 horizons
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=0.02, mode=mode,
+                                        plan_check=2)
+        rec[f"{'filtered' if mode == 'switch' else mode}_margin_0.02_plan_check_2"] = out = \
+            measure(env)
+        out.update(mode=mode, margin=0.02, plan_check=2)
     starts = sample_certified_starts(vf, cert, episodes, seed)
     for mode in ("switch", "smooth"):
         env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=0.02, mode=mode)
         rec[f"certified_starts_{mode}_margin_0.02"] = out = measure(env, {"state": starts})
         out.update(mode=mode, margin=0.02, starts="sample_certified_starts(seed=seed)")
+        env = VectorSafetyFilterWrapper(make(), vf, cert, band=band, margin=0.02, mode=mode,
+                                        plan_check=2)
+        rec[f"certified_starts_{mode}_margin_0.02_plan_check_2"] = out = measure(
+            env, {"state": starts})
+        out.update(mode=mode, margin=0.02, plan_check=2,
+                   starts="sample_certified_starts(seed=seed)")
     rec["certified_starts_unfiltered"] = measure(make(), {"state": starts})
     return rec
 
@@ -163,11 +177,12 @@ def main(argv: list[str] | None = None) -> int:
                                                   tuple(args.gammas), tuple(args.holds))
         for key, val in rec.items():
             if isinstance(val, dict):
-                print(f"{name:24s} {key:36s} collisions {val['failures']:5d}/{val['episodes']} "
+                print(f"{name:24s} {key:46s} collisions {val['failures']:5d}/{val['episodes']} "
                       f"(in {val['failures_in']}/{val['starts_in']}, out {val['failures_out']}) "
                       f"CP95 {val['collision_upper_95']:.2e}  changed {val['interventions']:6d}  "
                       f"fallback {val['fallbacks']:6d}  restarts {val['restarts']} expired "
-                      f"{val['expired_steps']}  total change {val['change_sum']:.1f}  mean "
+                      f"{val['expired_steps']} rescues {val['rescues']} unsafe "
+                      f"{val['unsafe_plans']}  total change {val['change_sum']:.1f}  mean "
                       f"{val['mean_change']:.4f} (per changed "
                       f"{val['mean_change_when_changed']:.3f})  {val['seconds']:.2f} s",
                       flush=True)

@@ -52,6 +52,8 @@ Gymnasium.
 
 from __future__ import annotations
 
+import itertools
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -173,7 +175,12 @@ class FilterInfo:
       restarted from the current state, which lies in the certified set (module docstring);
     * ``expired``: ``[B]`` bool, avoid: the row's plan has run its full horizon and the current
       state is outside the certified set: the backup control applied (``tau = T``) carries no
-      guarantee.
+      guarantee;
+    * ``rescued``: ``[B]`` bool, with plan checks (``plan_check > 0``): the plan that would have
+      started here failed its simulation, and the applied action is the first rescue candidate
+      whose next state's plan passes it (:meth:`SafetyFilter.check_plans`);
+    * ``plan_unsafe``: ``[B]`` bool, with plan checks: the plan failed its simulation and no
+      rescue candidate passed; the backup applied is a best effort.
 
     ``active`` is ``True`` wherever the filter changed the agent's action: the backup in
     ``"switch"`` mode; the correction or the backup in ``"smooth"`` mode (the same rows as switch
@@ -190,6 +197,14 @@ class FilterInfo:
     infeasible: torch.Tensor
     restarted: torch.Tensor
     expired: torch.Tensor
+    rescued: torch.Tensor | None = None
+    plan_unsafe: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.rescued is None:
+            self.rescued = torch.zeros_like(self.active)
+        if self.plan_unsafe is None:
+            self.plan_unsafe = torch.zeros_like(self.active)
 
 
 def require_env_system(what: str, system: Any, env_system: Any) -> None:
@@ -322,6 +337,9 @@ class SafetyFilter:
         anticipate: smooth mode only (integer ``>= 0``, default ``SMOOTH_ANTICIPATE``): the agent
             steps after the look-ahead, with its action held, that must pass too for the row to
             be left alone; 0: act exactly where switch mode acts.
+        plan_check: avoid filters, any mode (integer ``>= 0``, default 0: off): simulate every
+            backup plan as it starts, for this many plan horizons, and rescue the rows whose plan
+            fails (:meth:`check_plans`).
         margin_samples, margin_seed: the derived margin's sample count and seed.
     """
 
@@ -329,7 +347,7 @@ class SafetyFilter:
                  margin: float | None = None, mode: str = "switch", *, dt: float,
                  integrator: str = "rk4", substeps: int = 1, band: Any = None,
                  gamma: float | None = None, hold: int | None = None,
-                 anticipate: int | None = None,
+                 anticipate: int | None = None, plan_check: int = 0,
                  margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -353,8 +371,15 @@ class SafetyFilter:
             raise ValueError(f"anticipate applies to mode='smooth' only (mode is {mode!r})")
         if anticipate is not None and (int(anticipate) != anticipate or anticipate < 0):
             raise ValueError(f"anticipate must be an integer >= 0, got {anticipate}")
+        if isinstance(plan_check, bool) or int(plan_check) != plan_check or plan_check < 0:
+            raise ValueError(f"plan_check must be an integer >= 0 (plan horizons simulated), "
+                             f"got {plan_check!r}")
         self.value_function = value_function
         self.system: ControlAffineSystem = value_function.system
+        if plan_check and self.system.mode != "avoid":
+            raise ValueError("plan_check applies to avoid filters (a reach plan runs to the "
+                             "task's deadline, not for a fixed horizon)")
+        self.plan_check = int(plan_check)
         if mode != "switch" and type(self.system.control_set).__name__ != "Box":
             raise ValueError(f"mode={mode!r} needs a box control set, {self.system.name} has "
                              f"{type(self.system.control_set).__name__}")
@@ -400,7 +425,7 @@ class SafetyFilter:
     def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
                 margin: float | None = None, mode: str = "switch", band: Any = None, *,
                 gamma: float | None = None, hold: int | None = None,
-                anticipate: int | None = None,
+                anticipate: int | None = None, plan_check: int = 0,
                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0) -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
@@ -412,8 +437,8 @@ class SafetyFilter:
         require_env_system("value function", value_function.system, base.system)
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
-                   hold=hold, anticipate=anticipate, margin_samples=margin_samples,
-                   margin_seed=margin_seed)
+                   hold=hold, anticipate=anticipate, plan_check=plan_check,
+                   margin_samples=margin_samples, margin_seed=margin_seed)
 
     # ------------------------------------------------------------------ pieces
     def control_of(self, actions: torch.Tensor) -> torch.Tensor:
@@ -545,11 +570,10 @@ class SafetyFilter:
             active, elapsed, t_left, states)
         if rows.numel():
             applied[rows] = self.safe_action(states[rows], tau)
-        return applied, FilterInfo(active=active, lookahead_value=value, backup_tau=backup_tau,
-                                   agent_action=a, applied_action=applied,
-                                   plan_elapsed=new_elapsed, fallback=active,
-                                   infeasible=torch.zeros_like(active), restarted=restarted,
-                                   expired=expired)
+        return applied, self._checked(states, elapsed, FilterInfo(
+            active=active, lookahead_value=value, backup_tau=backup_tau, agent_action=a,
+            applied_action=applied, plan_elapsed=new_elapsed, fallback=active,
+            infeasible=torch.zeros_like(active), restarted=restarted, expired=expired))
 
     def _backup_plan(self, backup: torch.Tensor, elapsed: torch.Tensor,
                      t_left: torch.Tensor | None, states: torch.Tensor
@@ -584,6 +608,106 @@ class SafetyFilter:
         backup_tau[rows] = tau
         return (rows, started, tau, backup_tau, torch.where(backup, started + self.dt, nan),
                 restarted, expired)
+
+    # ------------------------------------------------------------------ plan checks
+    def plan_steps(self) -> int:
+        """``K``: env steps of one backup plan (``s = 0, dt, ..`` until ``s >= T``)."""
+        return max(1, math.ceil(float(self.system.horizon) / self.dt * (1.0 - PLAN_EXPIRY_RTOL)))
+
+    def plan_safe(self, states: torch.Tensor, horizons: int | None = None) -> torch.Tensor:
+        """``[R, n] -> [R]`` bool: the backup plan started at ``states`` (``s = 0``) stays out of
+        the target for ``horizons`` plan horizons (default ``plan_check``), simulated exactly as
+        the filter would run it: at each of ``K = plan_steps()`` env steps the action
+        :meth:`safe_action` at ``tau = T - k dt``, one env step by :meth:`lookahead` (the env's
+        integrator and step, in ``states``' dtype), and ``l(x_k) > 0`` at every step (the env's
+        own failure test); after ``K`` steps the plan restarts at ``s = 0`` (as the filter
+        restarts a plan that ran its horizon). ``R`` value-and-gradient calls per step."""
+        h = int(self.plan_check if horizons is None else horizons)
+        k_plan, horizon = self.plan_steps(), float(self.system.horizon)
+        x = states
+        with torch.no_grad():
+            ok = self.system.target(x) > 0
+            for k in range(k_plan * h):
+                live = torch.nonzero(ok).flatten()
+                if not live.numel():
+                    break
+                tau = max(horizon - (k % k_plan) * self.dt, 0.0)
+                a = self.safe_action(x[live], tau)
+                x = x.clone()
+                x[live] = self.lookahead(x[live], self.control_of(a))
+                ok[live] = self.system.target(x[live]) > 0
+        return ok
+
+    def rescue_candidates(self, backup: torch.Tensor) -> list[torch.Tensor]:
+        """Actions tried, in order, where a plan fails its simulation: the backup action itself
+        (``[R, m]``), then the corners of ``[-1, 1]^m`` (when ``2^m <= 16``; else the two
+        opposite corners ``-1`` and ``+1``)."""
+        m = backup.shape[1]
+        corners = (itertools.product((-1.0, 1.0), repeat=m) if 2 ** m <= 16
+                   else ((-1.0,) * m, (1.0,) * m))
+        return [backup] + [torch.tensor(c, dtype=backup.dtype, device=backup.device)
+                           .expand_as(backup) for c in corners]
+
+    def check_plans(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
+                    ) -> FilterInfo:
+        """Plan checks on one filtered batch (``plan_check > 0``; ``info`` is updated in place).
+
+        The rows where a plan starts now (a backup applied with no plan before, a restart, or a
+        plan that ran out outside the certified set) are simulated from the current state
+        (:meth:`plan_safe`, ``plan_check`` horizons). A passing plan runs as usual; where it ran
+        out outside the certified set it restarts (``restarted``) instead of running without a
+        guarantee. Where the plan fails, the first of :meth:`rescue_candidates` whose next state
+        is out of the target and whose plan from there passes its simulation is applied instead
+        (``rescued``; the plan is dropped, so the next step starts a checked plan if the agent's
+        action fails again); if none passes, the backup stays, a best effort (``plan_unsafe``).
+        What it adds to the certificate: for a deterministic env (no disturbance input) the
+        simulation is the trajectory the filter will follow if the agent's actions keep failing,
+        so each plan it starts is safe for ``plan_check`` horizons by computation, state by state,
+        where the certificate bounds the failing fraction of the set by volume only."""
+        fresh = torch.isfinite(info.backup_tau) & (torch.isnan(elapsed) | info.restarted
+                                                   | info.expired)
+        rows = torch.nonzero(fresh).flatten()
+        if not rows.numel():
+            return info
+        horizon = float(self.system.horizon)
+        x = states[rows]
+        ok = self.plan_safe(x)
+        revive = rows[ok & info.expired[rows]]  # ran out outside the set, but its plan passes
+        if revive.numel():
+            info.expired[revive] = False
+            info.restarted[revive] = True
+            info.backup_tau[revive] = horizon
+            info.plan_elapsed[revive] = self.dt
+            info.applied_action[revive] = self.safe_action(states[revive], horizon)
+        bad = rows[~ok]
+        if bad.numel():
+            xb = states[bad]
+            done = torch.zeros(bad.numel(), dtype=torch.bool, device=states.device)
+            for cand in self.rescue_candidates(info.applied_action[bad]):
+                todo = torch.nonzero(~done).flatten()
+                if not todo.numel():
+                    break
+                x1 = self.lookahead(xb[todo], self.control_of(cand[todo]))
+                with torch.no_grad():
+                    good = self.system.target(x1) > 0
+                if good.any():
+                    good[good.clone()] = self.plan_safe(x1[good])
+                sel = todo[good]
+                info.applied_action[bad[sel]] = cand[sel]
+                done[sel] = True
+            nan = float("nan")
+            saved = bad[done]
+            info.rescued[saved] = True
+            info.plan_elapsed[saved] = nan
+            info.backup_tau[saved] = nan
+            info.restarted[saved] = False
+            info.expired[saved] = False
+            info.plan_unsafe[bad[~done]] = True
+        return info
+
+    def _checked(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
+                 ) -> FilterInfo:
+        return self.check_plans(states, elapsed, info) if self.plan_check else info
 
     # ------------------------------------------------------------------ smooth mode
     def hold_value_gradient(self, states: torch.Tensor, actions: torch.Tensor,
@@ -714,11 +838,10 @@ class SafetyFilter:
             backup_tau[kept] = nan
             restarted[kept] = False
             expired[kept] = False
-        return applied, FilterInfo(active=fail, lookahead_value=value, backup_tau=backup_tau,
-                                   agent_action=a, applied_action=applied,
-                                   plan_elapsed=new_elapsed, fallback=fallback,
-                                   infeasible=torch.zeros_like(fail), restarted=restarted,
-                                   expired=expired)
+        return applied, self._checked(states, elapsed, FilterInfo(
+            active=fail, lookahead_value=value, backup_tau=backup_tau, agent_action=a,
+            applied_action=applied, plan_elapsed=new_elapsed, fallback=fallback,
+            infeasible=torch.zeros_like(fail), restarted=restarted, expired=expired))
 
     # ------------------------------------------------------------------ barrier mode
     def barrier_halfspace(self, states: torch.Tensor, tau: torch.Tensor | float
@@ -794,7 +917,7 @@ class SafetyFilter:
             if (~fresh).any():
                 act[~fresh] = self.safe_action(states[rows[~fresh]], tau[~fresh])
             applied[rows] = act
-        return applied, FilterInfo(active=moved | fallback, lookahead_value=value,
-                                   backup_tau=backup_tau, agent_action=a, applied_action=applied,
-                                   plan_elapsed=new_elapsed, fallback=fallback,
-                                   infeasible=~feasible, restarted=restarted, expired=expired)
+        return applied, self._checked(states, elapsed, FilterInfo(
+            active=moved | fallback, lookahead_value=value, backup_tau=backup_tau,
+            agent_action=a, applied_action=applied, plan_elapsed=new_elapsed, fallback=fallback,
+            infeasible=~feasible, restarted=restarted, expired=expired))

@@ -21,7 +21,8 @@ from safety_filter.filter import FilterInfo, SafetyFilter
 __all__ = ["VectorSafetyFilterWrapper", "run_first_episodes", "vector_pursuit_policy"]
 
 INFO_KEYS = ("filter_active", "filter_fallback", "agent_action", "applied_action",
-             "lookahead_value", "backup_tau", "filter_restarted", "filter_expired")
+             "lookahead_value", "backup_tau", "filter_restarted", "filter_expired",
+             "filter_rescued", "filter_plan_unsafe")
 
 
 def _check_vector_env(env: Any) -> Any:
@@ -55,12 +56,14 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         value_function, certificate, band: as for
             :class:`~safety_filter.wrapper.SafetyFilterWrapper`; a certificate of another model
             is refused.
-        margin, mode, gamma, hold, anticipate: see :class:`~safety_filter.filter.SafetyFilter`
+        margin, mode, gamma, hold, anticipate, plan_check: see
+            :class:`~safety_filter.filter.SafetyFilter`
             (``margin=None``, the default, derives the margin from the system and the env's
             step; ``self.margin_source`` says where it came from; ``mode="smooth"`` replaces
             the backup by the smallest passing correction where one exists, ``hold`` its agent
             steps, and acts ``anticipate`` steps early; ``mode="barrier"`` projects onto a
-            barrier condition, ``gamma`` its rate).
+            barrier condition, ``gamma`` its rate; ``plan_check=2`` simulates each backup plan
+            as it starts and rescues rows whose plan fails).
 
     ``step(actions [N, m])`` returns the env's step with ``infos`` extended by arrays
     ``filter_active [N]`` (bool: the filter changed the action), ``filter_fallback [N]``
@@ -70,22 +73,27 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
     ``backup_tau [N]`` (float64, NaN where the single wrapper reports None / on autoreset steps),
     ``filter_restarted [N]`` and ``filter_expired [N]`` (bool: the row's backup plan ran its
     horizon and restarted from a certified state / its state was outside the certified set, no
-    guarantee; :mod:`safety_filter.filter`, "plan restart"), each with its ``_``-prefixed mask.
+    guarantee; :mod:`safety_filter.filter`, "plan restart"), ``filter_rescued [N]`` and
+    ``filter_plan_unsafe [N]`` (bool, with plan checks: the row's new plan failed its simulation
+    and a rescue action was applied / no rescue passed;
+    :meth:`~safety_filter.filter.SafetyFilter.check_plans`), each with its ``_``-prefixed mask.
     ``self.filter`` is the core; ``self.plan_elapsed`` the rows' plans (NaN: none);
     ``interventions`` counts filtered row-steps, ``fallbacks`` the row-steps that got the backup
     control, ``restarts`` the backup plans restarted from a certified state after running their
     horizon, ``expired_steps`` the backup row-steps of plans that ran out outside the certified
-    set (no guarantee; :mod:`safety_filter.filter`, "plan restart").
+    set (no guarantee; :mod:`safety_filter.filter`, "plan restart"), ``rescues`` and
+    ``unsafe_plans`` the row-steps with ``filter_rescued`` / ``filter_plan_unsafe``.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
                  margin: float | None = None, band: Any = None, mode: str = "switch", *,
                  gamma: float | None = None, hold: int | None = None,
-                 anticipate: int | None = None):
+                 anticipate: int | None = None, plan_check: int = 0):
         base = _check_vector_env(env)
         super().__init__(env)
         self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
-                                           gamma=gamma, hold=hold, anticipate=anticipate)
+                                           gamma=gamma, hold=hold, anticipate=anticipate,
+                                           plan_check=plan_check)
         self.margin_source = self.filter.margin_source
         self.value_function = value_function
         self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta
@@ -101,6 +109,8 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         self.fallbacks = 0
         self.restarts = 0
         self.expired_steps = 0
+        self.rescues = 0
+        self.unsafe_plans = 0
         self.steps = 0
 
     def _time_left(self) -> np.ndarray:
@@ -131,6 +141,8 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         fallback = np.zeros(n, dtype=bool)
         restarted = np.zeros(n, dtype=bool)
         expired = np.zeros(n, dtype=bool)
+        rescued = np.zeros(n, dtype=bool)
+        unsafe = np.zeros(n, dtype=bool)
         value = np.full(n, np.nan)
         backup_tau = np.full(n, np.nan)
         self.plan_elapsed[torch.as_tensor(np.flatnonzero(resetting), device=self.device)] = (
@@ -151,6 +163,8 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
             self.plan_elapsed[idx] = info.plan_elapsed
             restarted[live] = info.restarted.cpu().numpy()
             expired[live] = info.expired.cpu().numpy()
+            rescued[live] = info.rescued.cpu().numpy()
+            unsafe[live] = info.plan_unsafe.cpu().numpy()
         applied_np = applied.numpy()
         obs, reward, terminated, truncated, infos = self.env.step(applied_np)
         self._steps += 1
@@ -161,11 +175,14 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         self.fallbacks += int(fallback.sum())
         self.restarts += int(restarted.sum())
         self.expired_steps += int(expired.sum())
+        self.rescues += int(rescued.sum())
+        self.unsafe_plans += int(unsafe.sum())
         infos = dict(infos)
         extra = {"filter_active": active, "filter_fallback": fallback, "agent_action": agent.numpy(),
                  "applied_action": applied_np.copy(), "lookahead_value": value,
                  "backup_tau": backup_tau, "filter_restarted": restarted,
-                 "filter_expired": expired}
+                 "filter_expired": expired, "filter_rescued": rescued,
+                 "filter_plan_unsafe": unsafe}
         mask = np.ones(n, dtype=bool)
         for key, val in extra.items():
             infos[key] = val
@@ -211,7 +228,8 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
     had passed; 0: the backup plan had run its full horizon, before plans restarted; ``T`` with
     ``filter_expired``). Behind a filter also ``restarts`` and ``expired_steps`` (row-steps within
     first episodes whose plan restarted / ran past its horizon outside the certified set) and
-    ``expired_rows`` (episodes with such a step). ``options`` go to ``reset`` (e.g. ``{"state":
+    ``expired_rows`` (episodes with such a step), ``rescues`` and ``unsafe_plans`` (row-steps
+    with ``filter_rescued`` / ``filter_plan_unsafe``). ``options`` go to ``reset`` (e.g. ``{"state":
     starts}``); ``classify(starts [N, n]) -> [N]`` bool (e.g. start in the certified set,
     :func:`safety_filter.starts.in_certified_set`) adds ``starts_in`` (its count),
     ``failures_in`` and ``failures_out`` (failures from starts it marks and from the others)."""
@@ -224,6 +242,7 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
     failed = np.zeros(n, dtype=bool)
     succeeded = np.zeros(n, dtype=bool)
     interventions = steps = fallbacks = row_steps = restarts = expired_steps = 0
+    rescues = unsafe_plans = 0
     expired_rows = np.zeros(n, dtype=bool)
     change_sum = 0.0
     while alive.any():
@@ -247,12 +266,16 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
             restarts += int((alive & info["filter_restarted"]).sum())
             expired_steps += int((alive & info["filter_expired"]).sum())
             expired_rows |= alive & info["filter_expired"]
+        if "filter_rescued" in info:
+            rescues += int((alive & info["filter_rescued"]).sum())
+            unsafe_plans += int((alive & info["filter_plan_unsafe"]).sum())
         alive &= ~(np.asarray(term) | np.asarray(trunc))
     rows = np.flatnonzero(failed)
     out = {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
            "steps": steps, "interventions": interventions, "fallbacks": fallbacks,
            "restarts": restarts, "expired_steps": expired_steps,
-           "expired_rows": int(expired_rows.sum()),
+           "expired_rows": int(expired_rows.sum()), "rescues": rescues,
+           "unsafe_plans": unsafe_plans,
            "row_steps": row_steps, "change_sum": change_sum,
            "mean_change": change_sum / row_steps if row_steps else 0.0,
            "mean_change_when_changed": change_sum / interventions if interventions else 0.0,

@@ -86,10 +86,13 @@ class SafetyFilterWrapper(gym.Wrapper):
     core owns the levels, the margin, the pass test's constants and the backup control; a step
     filters one row (``B = 1``; the env's float64 state, its ``time_to_go``, the running plan's
     elapsed time) and sends the row's applied action to the env. Modes other than ``"switch"``
-    run every step through the core. ``info`` also has ``filter_fallback`` (the backup control
-    was applied: ``filter_active`` itself in switch mode; :class:`~safety_filter.filter.FilterInfo`),
-    ``filter_restarted`` and ``filter_expired`` (the backup plan ran its horizon and restarted
-    from a certified state / the state was outside the certified set: no guarantee this step).
+    run every step through the core, and so do filters with plan checks (``plan_check=2``).
+    ``info`` also has ``filter_fallback`` (the backup control was applied: ``filter_active`` itself
+    in switch mode; :class:`~safety_filter.filter.FilterInfo`), ``filter_restarted`` and
+    ``filter_expired`` (the backup plan ran its horizon and restarted from a certified state / the
+    state was outside the certified set: no guarantee this step), ``filter_rescued`` and
+    ``filter_plan_unsafe`` (with plan checks: a new plan failed its simulation and a rescue action
+    was applied / none passed; :meth:`~safety_filter.filter.SafetyFilter.check_plans`).
 
     What the filter guarantees with a band certificate (each statement with probability
     ``1 - beta``, jointly ``1 - 2 beta``; by volume; for the certificate's rollouts): at most
@@ -167,7 +170,7 @@ class SafetyFilterWrapper(gym.Wrapper):
             agent = arr.astype(np.float32)
         if not np.isfinite(agent).all():  # NaN, inf, or finite float64 beyond float32's range
             self.filter.check_actions(agent[None], 1)
-        if self.float_path and self.filter.mode == "switch":
+        if self.float_path and self.filter.mode == "switch" and not self.filter.plan_check:
             applied, active, value, tau, extra = self._step_floats(base, agent)
         else:
             applied, active, value, tau, extra = self._step_core(base, agent)
@@ -196,7 +199,9 @@ class SafetyFilterWrapper(gym.Wrapper):
         tau = float(finfo.backup_tau[0])
         extra = {"filter_fallback": bool(finfo.fallback[0]),
                  "filter_restarted": bool(finfo.restarted[0]),
-                 "filter_expired": bool(finfo.expired[0])}
+                 "filter_expired": bool(finfo.expired[0]),
+                 "filter_rescued": bool(finfo.rescued[0]),
+                 "filter_plan_unsafe": bool(finfo.plan_unsafe[0])}
         return (applied_t[0].numpy(), bool(finfo.active[0]), float(finfo.lookahead_value[0]),
                 None if np.isnan(tau) else tau, extra)
 
@@ -222,7 +227,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         passes = (value > core.delta + core.margin if self.system.mode == "avoid"
                   else value < core.delta - core.margin)
         extra = {"filter_fallback": not passes, "filter_restarted": False,
-                 "filter_expired": False}
+                 "filter_expired": False, "filter_rescued": False, "filter_plan_unsafe": False}
         if passes:
             self._backup_elapsed = None
             return agent, False, value, None, extra
