@@ -29,10 +29,12 @@ after clipping) and the env's step ``dt``:
   (``backup_tau = T``), a best effort with no guarantee, and repeats the check on every later
   step (``s_i`` keeps growing past ``T``), so a certified plan restarts as soon as the state is
   back in the set. Why ``tau = T`` and not ``tau = 0`` (the optimal control for the obstacle term
-  ``l`` alone, the rule before): on 4,096 greedy 9-D episodes (margin 0.02) 2,490 episodes
-  reached a plan that had run out outside the set; 5 of them collided under ``tau = 0``, 2 under
-  ``tau = T`` (``benchmarks/results/vector_filter_demo.json``, ``filtered_margin_0.02`` against
-  ``expired_plan_tau0_margin_0.02``); ``l`` only looks at the distance now.
+  ``l`` alone, the rule before): on 4,096 greedy 9-D episodes (margin 0.02, the band's level)
+  2,465 episodes reached a plan that had run out outside the set; 5 of them collided under
+  ``tau = 0``, 2 under ``tau = T`` (``benchmarks/results/vector_filter_demo.json``,
+  ``filtered_margin_0.02`` against ``expired_plan_tau0_margin_0.02``); ``l`` only looks at the
+  distance now. With plan checks (``plan_check > 0``, :meth:`SafetyFilter.check_plans`) a plan
+  that ran out restarts wherever its simulation passes, and none collided.
 
 ``delta`` is the certificate's level, or the band-specific level when the certificate (or the
 ``band`` given) carries one, as the single-env wrapper chooses it.
@@ -309,7 +311,7 @@ class SafetyFilter:
     ``"switch"`` mode or is the verified backup plan, so barrier mode keeps switch mode's
     guarantee and only changes which passing action is applied. It acts before switch mode would
     (where ``h`` falls fast), so it changes more steps, each by less (Dubins3D demo, margin 0.02,
-    ``gamma = 5/s``: 75,522 changed steps at 1.388 per changed step, switch 57,251 at 1.787).
+    ``gamma = 5/s``: 75,641 changed steps at 1.388 per changed step, switch 57,313 at 1.788).
 
     **margin**: how far inside the level the look-ahead value must stay. Default (``None``): the
     largest one-step change of ``V(., T)`` towards the boundary over one env step,

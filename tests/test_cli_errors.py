@@ -18,6 +18,8 @@ BAD = [
     (["rl", "no-such-env"], "unknown env 'no-such-env'"),
     (["demo", "--certify-episodes", "2"], "--certify-episodes"),
     (["demo", "--episodes", "0"], "--episodes"),
+    (["demo", "--plan-check", "-1"], "--plan-check must be >= 0"),
+    (["demo", "--model", "rocket-landing", "--plan-check", "2"], "applies to the avoid models"),
     (["train", "single-integrator", "--system-params", "{bad"], "not valid JSON"),
     (["train", "single-integrator", "--param", "novalue"], "KEY=VALUE"),
     (["train", "no-such-system"], "unknown system 'no-such-system'"),

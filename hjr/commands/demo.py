@@ -40,6 +40,10 @@ def _check_args(args: argparse.Namespace) -> None:
                        f"{args.certify_episodes:g}")
     if not 0 < args.beta < 1:
         raise CLIError(f"--beta must be in (0, 1), got {args.beta:g}")
+    if args.plan_check < 0:
+        raise CLIError(f"--plan-check must be >= 0 (plan horizons simulated), got {args.plan_check}")
+    if args.plan_check and args.model in REACH_MODELS:
+        raise CLIError(f"--plan-check applies to the avoid models, not {args.model}")
     if args.model not in REACH_MODELS:
         for opt in ("agent", "starts"):
             if getattr(args, opt) is not None:
@@ -92,7 +96,7 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     raw = run_episodes(raw_env, policy, args.episodes, args.seed)
     band = _band(args, certificate, vf)
     safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
-                                   band=band)
+                                   band=band, plan_check=args.plan_check)
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
     print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}..")
     print(f"certified level delta = {certificate['delta']:+.4f}  "
@@ -210,6 +214,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--band", action=argparse.BooleanOptionalAction, default=True,
                    help="use the shipped band certificate's level inside the band where it "
                         "raised it (default on)")
+    p.add_argument("--plan-check", type=int, default=0, metavar="H",
+                   help="avoid models: simulate each backup plan as it starts for H horizons and "
+                        "rescue the rows whose plan fails (default 0: off)")
     p.add_argument("--out", default="demo.png", help="PNG of the paths ('' for none)")
     p.add_argument("--certify-episodes", type=float, default=0.0, metavar="EPSILON",
                    help="also bound the filtered agent's episode failure probability by "
