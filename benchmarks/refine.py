@@ -128,7 +128,7 @@ def load_start(name: str):
 
 
 def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, threads: int,
-               rounds: int | None = None) -> dict:
+               rounds: int | None = None, validate_final: int = 0) -> dict:
     s = SETTINGS[name]
     start = s.get("start")
     cfg = dict(s["config"], **({} if rounds is None else {"rounds": rounds}))
@@ -176,6 +176,11 @@ def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, thr
                                                                  volumes.items()},
                                    "learned_volume": float(learned.float().mean()),
                                    "seconds": time.perf_counter() - t1}
+        if validate_final and final.certified:
+            from safety_filter.validate import validate as validate_run
+
+            rep = validate_run(vf, final, validate_final, 0, progress=False)
+            record["paper_setting"]["validation"] = rep.to_dict()
     return record
 
 
@@ -276,6 +281,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None,
                     help="override the rounds of the settings (a run resumed with fewer rounds "
                          "than it has done ends there and is certified)")
+    ap.add_argument("--validate-final", type=int, default=0,
+                    help="fresh states validating the final (paper-setting) certificate; 0: none")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--plot-only", action="store_true")
     ap.add_argument("--figures", action="store_true",
@@ -286,7 +293,7 @@ def main() -> None:
     if not args.plot_only:
         for name in args.systems:
             rec = run_system(name, args.runs, args.validate, args.max_rounds, args.threads,
-                             args.rounds)
+                             args.rounds, args.validate_final)
             # re-read: another process may have written other systems meanwhile
             results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
             results["systems"][name] = rec

@@ -199,23 +199,36 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
 
 def certify_final(refined, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0,
                   rollout_config: RolloutConfig | None = None, volume_samples: int = 200_000,
-                  progress: bool = False):
+                  progress: bool = False, candidates: int = 3):
     """Certify a refinement run's result at the requested setting, never worse than its start.
 
-    The loop picks its best round by a reduced-setting verification, which is noisy; so the best
-    round *and* round 0 (the input model) are verified at ``(epsilon, beta)`` and the one with the
-    larger certified volume (``volume_samples`` domain states, the same for both) is returned:
-    ``(value function, VerificationResult, round, {round: volume})``. ``refined`` is a
-    :class:`training.refinement.RefineResult`; the input is compared only when the run kept
-    ``rounds/`` (``keep_rounds``, the default).
+    The loop picks its best round by a reduced-setting verification, which is noisy (on the
+    poor Dubins3D network, the round that ranked second at beta 1e-6, 0.843 against 0.878,
+    certified more at beta 1e-16, 0.868 against 0.859); so the ``candidates`` best rounds by
+    that ranking *and* round 0 (the input model) are verified at ``(epsilon, beta)`` and the one
+    with the largest certified volume (``volume_samples`` domain states, the same for all) is
+    returned: ``(value function, VerificationResult, round, {round: volume})``. ``refined`` is a
+    :class:`training.refinement.RefineResult`; rounds other than the best are compared only when
+    the run kept ``rounds/`` (``keep_rounds``, the default).
     """
     from safety_filter.verify import verify
     from training.io import load_value_function
 
+    if int(candidates) < 1:
+        raise ValueError(f"candidates must be >= 1, got {candidates}")
     best = refined.value_function
     system = best.system
+    ranked = sorted((h for h in refined.history if h.get("certified_volume") is not None),
+                    key=lambda h: -float(h["certified_volume"]))
     rounds = [refined.best_round]
-    if refined.best_round != 0 and (refined.out_dir / "rounds" / "round-000" / "model.json").exists():
+    for h in ranked:
+        if len(rounds) >= int(candidates):
+            break
+        r = int(h["round"])
+        if r not in rounds and (refined.out_dir / "rounds" / f"round-{r:03d}" / "model.json"
+                                ).exists():
+            rounds.append(r)
+    if 0 not in rounds and (refined.out_dir / "rounds" / "round-000" / "model.json").exists():
         rounds.append(0)  # without keep_rounds the input is not on disk: the best round alone
     g = torch.Generator().manual_seed(derive_seed(seed, 11))
     x = system.sample_domain(volume_samples, g)

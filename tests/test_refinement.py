@@ -162,8 +162,9 @@ def test_hjr_refine_pauses_resumes_and_certifies(tmp_path, capsys):
     cert = read_certificate(tmp_path / "run" / "certificate.json", final)  # bound to that model
     assert code == (0 if cert["converged"] else 1)
     info = cert["extra"]["refinement"]
-    assert info["rounds"] == 3 and info["certified_round"] in (0, info["best_round"])
     vols = info["certified_volumes"]
+    assert info["rounds"] == 3 and str(info["certified_round"]) in vols
+    assert "0" in vols and str(info["best_round"]) in vols  # the input and the loop's best
     assert vols[str(info["certified_round"])] == max(vols.values())  # never worse than the input
 
 
