@@ -33,21 +33,16 @@ RESULTS = ROOT / "benchmarks" / "results" / "robust_certificates.json"
 
 
 def load(source: str):
-    """A value function from a shipped name, ``poor``/``expert`` or a model directory."""
-    if source in ("poor", "expert"):
-        from training import import_reference
+    """A value function from a shipped name, ``poor``/``expert`` (the published reference
+    directories) or a model path (:func:`hjr.loading.load_model`)."""
+    from hjr.loading import load_model
 
+    if source in ("poor", "expert"):
         path = REFERENCE / f"dubins3d-avoid-{source}"
         if not path.exists():
             raise SystemExit(f"the published {source} network is not at {path}")
-        return import_reference(path)
-    if Path(source).exists():
-        from training.io import load_value_function
-
-        return load_value_function(source)
-    from training import load_pretrained
-
-    return load_pretrained(source)
+        source = str(path)
+    return load_model(source)
 
 
 def measure(vf, k: int, validate_n: int) -> dict:

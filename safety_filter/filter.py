@@ -626,18 +626,18 @@ class SafetyFilter:
         restarts a plan that ran its horizon). ``R`` value-and-gradient calls per step."""
         h = int(self.plan_check if horizons is None else horizons)
         k_plan, horizon = self.plan_steps(), float(self.system.horizon)
-        x = states
         with torch.no_grad():
-            ok = self.system.target(x) > 0
+            ok = self.system.target(states) > 0
+            idx = torch.nonzero(ok).flatten()  # rows still out of the target, and their states
+            x = states[idx]
             for k in range(k_plan * h):
-                live = torch.nonzero(ok).flatten()
-                if not live.numel():
+                if not idx.numel():
                     break
-                tau = max(horizon - (k % k_plan) * self.dt, 0.0)
-                a = self.safe_action(x[live], tau)
-                x = x.clone()
-                x[live] = self.lookahead(x[live], self.control_of(a))
-                ok[live] = self.system.target(x[live]) > 0
+                a = self.safe_action(x, max(horizon - (k % k_plan) * self.dt, 0.0))
+                x = self.lookahead(x, self.control_of(a))
+                out = self.system.target(x) > 0
+                ok[idx[~out]] = False
+                x, idx = x[out], idx[out]
         return ok
 
     def rescue_candidates(self, backup: torch.Tensor) -> list[torch.Tensor]:
@@ -671,16 +671,14 @@ class SafetyFilter:
         rows = torch.nonzero(fresh).flatten()
         if not rows.numel():
             return info
-        horizon = float(self.system.horizon)
         x = states[rows]
         ok = self.plan_safe(x)
-        revive = rows[ok & info.expired[rows]]  # ran out outside the set, but its plan passes
-        if revive.numel():
-            info.expired[revive] = False
-            info.restarted[revive] = True
-            info.backup_tau[revive] = horizon
-            info.plan_elapsed[revive] = self.dt
-            info.applied_action[revive] = self.safe_action(states[revive], horizon)
+        # ran out outside the set, but its plan passes: a restart. Its action is already
+        # u*(x, grad V(x, T)) (the expired rule's tau = T), the restarted plan's first action.
+        revive = rows[ok & info.expired[rows]]
+        info.expired[revive] = False
+        info.restarted[revive] = True
+        info.plan_elapsed[revive] = self.dt
         bad = rows[~ok]
         if bad.numel():
             xb = states[bad]
@@ -723,7 +721,6 @@ class SafetyFilter:
         ``g = d v[:, worst] / d actions`` (the network's gradient at that state, through the
         integrator by autograd; float64; None when ``gradient`` is False: values only)."""
         avoid = self.system.mode == "avoid"
-        horizon = float(self.system.horizon)
         av = actions.to(torch.float64).detach().requires_grad_(gradient)
         u_agent = self.control_of(agent)
         xs = []
@@ -735,11 +732,7 @@ class SafetyFilter:
                 xs.append(x)
         vs, ps = [], []
         for j, xj in enumerate(xs):
-            if avoid:
-                tj: torch.Tensor | float = tau_next
-            else:
-                tj = (torch.as_tensor(tau_next, dtype=torch.float64) - j * self.dt).clamp(
-                    0.0, horizon)
+            tj = self._tau_ahead(tau_next, j)
             with torch.no_grad():
                 if gradient:
                     v, p = self.value_function.value_and_gradient(
@@ -765,19 +758,22 @@ class SafetyFilter:
         out = torch.zeros(nxt.shape[0], dtype=torch.bool, device=nxt.device)
         if not self.anticipate:
             return out
-        horizon = float(self.system.horizon)
         u = self.control_of(a)
         x = nxt
         with torch.no_grad():
             for j in range(1, int(self.anticipate) + 1):
                 x = self.lookahead(x, u)
-                if self.system.mode == "avoid":
-                    tj: torch.Tensor | float = tau_next
-                else:
-                    tj = (torch.as_tensor(tau_next, dtype=torch.float64) - j * self.dt).clamp(
-                        0.0, horizon)
-                out |= ~self.passes(self.value_function.value(x.to(torch.float32), tj))
+                out |= ~self.passes(self.value_function.value(x.to(torch.float32),
+                                                              self._tau_ahead(tau_next, j)))
         return out
+
+    def _tau_ahead(self, tau_next: torch.Tensor | float, j: int) -> torch.Tensor | float:
+        """``tau`` of the look-ahead state ``j`` steps after the first: avoid ``T`` (the
+        stationary set, ``tau_next`` itself); reach ``clip(tau_next - j dt, 0, T)``."""
+        if self.system.mode == "avoid":
+            return tau_next
+        return (torch.as_tensor(tau_next, dtype=torch.float64) - j * self.dt).clamp(
+            0.0, float(self.system.horizon))
 
     def _filter_smooth(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
                        t_left: torch.Tensor | None, elapsed: torch.Tensor
