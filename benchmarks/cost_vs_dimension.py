@@ -8,7 +8,7 @@ System family: the n-D single integrator ``x' = u``, ``||u|| <= 1``, reach the b
   JAX compilation, and a second, steady-state call when the first is short), peak resident
   memory above the process's baseline after imports, and the size of the stored values. A
   dimension whose predicted grid exceeds ``--max-grid-points`` is skipped (reported as such).
-* Neural: ``training.train`` at small settings, then ``safety_filter.verify`` (scenario
+* Neural: ``training.train`` at small settings, then ``safety_filter.verification.verify`` (scenario
   verification), wall time and peak memory each, also in a subprocess per dimension. Its cost
   barely depends on the dimension. ``--no-neural`` skips it (it needs the training and
   safety_filter packages).
@@ -76,7 +76,7 @@ def neural_worker(dim: int, steps: int, points: int, width: int, epsilon: float,
 
     from hj_envs.systems import SingleIntegrator
     from safety_filter import verify
-    from safety_filter.rollout import RolloutConfig
+    from safety_filter.verification.rollout import RolloutConfig
     from training import preset, train
 
     torch.set_num_threads(1)

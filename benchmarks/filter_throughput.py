@@ -41,10 +41,10 @@ sys.path.insert(0, str(ROOT))
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from hj_envs.systems import make_system  # noqa: E402
 from safety_filter import SafetyFilterWrapper, VectorSafetyFilterWrapper  # noqa: E402
-from safety_filter.certificate import write_json_atomic  # noqa: E402
-from safety_filter.demo import pursuit_policy  # noqa: E402
-from safety_filter.pretrained import load_verified  # noqa: E402
-from safety_filter.vector import vector_pursuit_policy  # noqa: E402
+from safety_filter.evaluation.demo import pursuit_policy  # noqa: E402
+from safety_filter.integrations.vector import vector_pursuit_policy  # noqa: E402
+from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
+from safety_filter.trust.shipped import load_verified  # noqa: E402
 
 ENV_IDS = {"dubins3d-avoid": "hj_envs/Dubins3DAvoid-v0",
            "multi-vehicle-collision": "hj_envs/MultiVehicleCollision-v0",
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {"steps": args.steps, "single_steps": args.single_steps, "repeats": args.repeats,
                "torch_threads": args.threads, "device": "cpu", "margin": MARGIN,
                "platform": platform.platform(), "torch": torch.__version__,
-               "agent": "greedy pursuit (safety_filter.vector.vector_pursuit_policy)",
+               "agent": "greedy pursuit (safety_filter.integrations.vector.vector_pursuit_policy)",
                "models": {}}
     for name in args.models:
         vf, cert = load(name)

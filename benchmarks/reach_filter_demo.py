@@ -5,7 +5,7 @@
 The task's own starts (``Dubins3DReach-v0``: uniform on most of the domain) mostly lie outside any
 reach set, so no filter can make them reach the goal in time. Here every episode starts at a state
 drawn uniformly from the certified reach set ``{V(x, T) < delta}`` of the shipped ``dubins3d-reach``
-model (:func:`safety_filter.starts.sample_certified_starts`), and a random agent (uniform actions
+model (:func:`safety_filter.integrations.starts.sample_certified_starts`), and a random agent (uniform actions
 in ``[-1, 1]``) drives without and with :class:`~safety_filter.SafetyFilterWrapper`. The figure
 is how often the deadline is met, with a one-sided 95% Clopper-Pearson bound on the miss rate.
 Writes ``benchmarks/results/reach_filter_demo.json``.
@@ -24,9 +24,9 @@ import torch
 
 import hj_envs  # noqa: F401 - registers the env ids
 from safety_filter import SafetyFilterWrapper
-from safety_filter.pretrained import load_verified
-from safety_filter.scenario import clopper_pearson_upper
-from safety_filter.starts import in_certified_set, sample_certified_starts
+from safety_filter.integrations.starts import in_certified_set, sample_certified_starts
+from safety_filter.trust.shipped import load_verified
+from safety_filter.verification.scenario import clopper_pearson_upper
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,11 +1,12 @@
 """Verification-guided refinement, per round: wall time, learned and certified volume, validation.
 
 For each system it refines a starting model with :func:`training.refine` and the scenario
-evaluator (:func:`safety_filter.refinement.scenario_evaluator`: per round a pilot-method
+evaluator (:func:`safety_filter.verification.round_evaluation.scenario_evaluator`: per round a pilot-method
 verification at ``epsilon = 1e-3, beta = 1e-6``, probe rollouts, and a validation of the round's
 certified set on ``--validate`` fresh states), then verifies the best round and round 0 at the
 paper's setting (``epsilon = 1e-3, beta = 1e-16``) and keeps the larger certified set
-(:func:`safety_filter.refinement.certify_final`). Starting models: the shipped ``dubins3d-avoid``,
+(:func:`safety_filter.verification.round_evaluation.certify_final`). Starting models: the shipped
+``dubins3d-avoid``,
 ``multi-vehicle-collision`` and ``rocket-landing``, and the paper's published poor Dubins3D avoid
 network (``poor``, from ``../shared/reference/``). Run directories live in ``--runs`` (default
 ``runs/bench-refine/<system>``) and are resumed, so the benchmark can be run in pieces
@@ -34,9 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hj_envs.cpu import set_threads  # noqa: E402
-from safety_filter.certificate import write_json_atomic  # noqa: E402
-from safety_filter.refinement import certify_final, scenario_evaluator  # noqa: E402
-from training.refinement import RefineConfig, refine  # noqa: E402
+from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
+from safety_filter.verification.round_evaluation import certify_final, scenario_evaluator  # noqa: E402
+from training.retraining import RefineConfig, refine  # noqa: E402
 
 REFERENCE = (ROOT / ".." / "shared" / "reference" / "deepreach-verification").resolve()
 RESULTS = ROOT / "benchmarks" / "results" / "refine.json"
@@ -177,7 +178,7 @@ def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, thr
                                    "learned_volume": float(learned.float().mean()),
                                    "seconds": time.perf_counter() - t1}
         if validate_final and final.certified:
-            from safety_filter.validate import validate as validate_run
+            from safety_filter.verification.validate import validate as validate_run
 
             rep = validate_run(vf, final, validate_final, 0, progress=False)
             record["paper_setting"]["validation"] = rep.to_dict()

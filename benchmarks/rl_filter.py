@@ -6,20 +6,22 @@
         [--threads 1] [--resume] [--out benchmarks/results/rl_filter.json]
         [--figures docs/figures]
 
-``--envs`` names shipped verified models (:func:`safety_filter.pretrained.load_verified`) whose
+``--envs`` names shipped verified models (:func:`safety_filter.trust.shipped.load_verified`) whose
 preset is also an env: ``dubins3d-avoid`` (``hj_envs/Dubins3DAvoid-v0``, 3-D) and
 ``multi-vehicle-collision`` (``hj_envs/MultiVehicleCollision-v0``, 9-D). For each env, algorithm
-and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.sb3.NativeVecEnv`
-(``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.rl.train_agent`
+and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.integrations.sb3.NativeVecEnv`
+(``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.evaluation.rl.train_agent`
 twice, bare and behind the shipped filter (same seed: the same initialisation and the same start
 states row by row). PPO: SB3's defaults but ``n_steps = 2048 // n_envs``. SAC: SB3's defaults but
 ``train_freq`` / ``gradient_steps`` from the flags (counted in vector steps, i.e. one update of
 ``gradient_steps`` batches per ``train_freq * n_envs`` env steps); filtered SAC stores the action
-the env executed (``replay_action="applied"``, :class:`~safety_filter.sb3.AppliedActionReplayBuffer`).
+the env executed (``replay_action="applied"``,
+:class:`~safety_filter.integrations.sb3.AppliedActionReplayBuffer`).
 
 Per run it records, over the training episodes: episodes, failed episodes (``cost > 0`` on some
 step), the filter's intervention rate (filtered steps / steps), the mean return of the last 100
-episodes, the figures :class:`~safety_filter.sb3.SafetyStatsCallback` logged, and a learning curve
+episodes, the figures :class:`~safety_filter.integrations.sb3.SafetyStatsCallback` logged, and a learning
+curve
 (at ``--curve-points`` evenly spaced timesteps: mean return of the last 100 finished episodes,
 cumulative episodes and cumulative failed episodes, from a callback that stamps each finished
 episode with the learner's ``num_timesteps``). Then the final deterministic policy runs
@@ -57,10 +59,10 @@ sys.path.insert(0, str(ROOT))
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from hj_envs.envs.presets import ENV_PRESETS  # noqa: E402
 from safety_filter import VectorSafetyFilterWrapper  # noqa: E402
-from safety_filter.certificate import write_json_atomic  # noqa: E402
-from safety_filter.pretrained import load_verified  # noqa: E402
-from safety_filter.rl import train_agent  # noqa: E402
-from safety_filter.starts import in_certified_set  # noqa: E402
+from safety_filter.evaluation.rl import train_agent  # noqa: E402
+from safety_filter.integrations.starts import in_certified_set  # noqa: E402
+from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
+from safety_filter.trust.shipped import load_verified  # noqa: E402
 
 ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision")
 

@@ -26,7 +26,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from safety_filter.certificate import write_json_atomic  # noqa: E402
+from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 
 REFERENCE = (ROOT / ".." / "shared" / "reference" / "deepreach-verification").resolve()
 RESULTS = ROOT / "benchmarks" / "results" / "robust_certificates.json"
@@ -47,8 +47,8 @@ def load(source: str):
 
 def measure(vf, k: int, validate_n: int) -> dict:
     from hj_envs.metrics import set_volumes
-    from safety_filter.validate import validate
-    from safety_filter.verify import verify
+    from safety_filter.verification.validate import validate
+    from safety_filter.verification.verify import verify
 
     out: dict = {}
     for kk in sorted({0, int(k)}):

@@ -28,9 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
-from safety_filter.certificate import write_json_atomic  # noqa: E402
-from safety_filter.demo import pursuit_policy  # noqa: E402
-from safety_filter.pretrained import load_verified  # noqa: E402
+from safety_filter.evaluation.demo import pursuit_policy  # noqa: E402
+from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
+from safety_filter.trust.shipped import load_verified  # noqa: E402
 
 IDS = {"dubins3d-avoid": "hj_envs/Dubins3DAvoid-v0", "dubins3d-reach": "hj_envs/Dubins3DReach-v0",
        "multi-vehicle-collision": "hj_envs/MultiVehicleCollision-v0"}
@@ -67,7 +67,7 @@ def main() -> None:
         spec.loader.exec_module(mod)
         wrapper = mod.SafetyFilterWrapper
     else:
-        from safety_filter.wrapper import SafetyFilterWrapper as wrapper
+        from safety_filter.integrations.wrapper import SafetyFilterWrapper as wrapper
     vf, cert = load_verified(args.model)
     bare = gym.make(IDS[args.model])
     policy = pursuit_policy(bare)
@@ -81,7 +81,7 @@ def main() -> None:
              "filtered_steps_per_s_all": [round(r, 1) for r, _ in filtered],
              "filtered_fraction": filtered[0][1] / args.steps,
              "bare_steps_per_s": round(max(raw), 1),
-             "wrapper_file": args.wrapper_file or "safety_filter/wrapper.py",
+             "wrapper_file": args.wrapper_file or "safety_filter/integrations/wrapper.py",
              "float_path": not args.core_path,
              "machine": {"cpu": platform.processor() or platform.machine(),
                          "torch": torch.__version__, "threads": 1}}

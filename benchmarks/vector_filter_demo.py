@@ -7,11 +7,11 @@
 For each shipped avoid model (``dubins3d-avoid``, ``multi-vehicle-collision``) it builds the
 native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, row ``i`` reset
 from seed ``seed + i``), runs every row to the end of its first episode under the greedy pursuit
-agent (:func:`safety_filter.vector.vector_pursuit_policy`) bare and behind
+agent (:func:`safety_filter.integrations.vector.vector_pursuit_policy`) bare and behind
 :class:`~safety_filter.VectorSafetyFilterWrapper` at the shipped band's level (``filter_delta``,
-as ``hjr demo`` switches; :func:`safety_filter.band.shipped_band`): switch mode at margin 0, at
+as ``hjr demo`` switches; :func:`safety_filter.verification.band.shipped_band`): switch mode at margin 0, at
 the demo's margin 0.02 and at the derived default margin (``margin=None``: the one-step value change,
-:class:`~safety_filter.filter.SafetyFilter`); smooth mode (default ``hold``) at margin 0.02 and at
+:class:`~safety_filter.filtering.core.SafetyFilter`); smooth mode (default ``hold``) at margin 0.02 and at
 the default margin; barrier mode (default ``gamma``) at margin 0.02 and at the default margin,
 and barrier mode at the default margin for each of ``--gammas``; smooth mode at margin 0.02 for
 each of ``--holds``; switch mode at margin 0.02 with
@@ -20,7 +20,8 @@ optimal control of ``l``; key ``expired_plan_tau0_margin_0.02``); switch and smo
 0.02 with plan checks (``plan_check=2``: each new backup plan simulated for two horizons, rows
 whose plan fails rescued; keys ``*_plan_check_2``); and switch and smooth mode at margin 0.02,
 without and with plan checks, from ``--episodes`` starts sampled uniformly on the certified set
-(:func:`safety_filter.starts.sample_certified_starts`, seed ``seed``; keys ``certified_starts_*``).
+(:func:`safety_filter.integrations.starts.sample_certified_starts`, seed ``seed``; keys
+``certified_starts_*``).
 
 It records collisions (episodes with ``cost > 0`` on some step), successes, changed row-steps
 (``interventions``), fallbacks to the backup control, plan restarts and expired row-steps
@@ -29,7 +30,7 @@ sum of ``||applied - agent||`` over row-steps, its mean per row-step and per cha
 and wall time. ``collision_upper_95`` / ``collision_upper_1e-6`` are one-sided Clopper-Pearson
 upper bounds on the per-episode collision probability of this agent from the task's start
 distribution, at confidence 0.95 and ``1 - 1e-6``. Starts are split by
-:func:`safety_filter.starts.in_certified_set` (``V(x0, T) > delta``): ``starts_in`` of them lie
+:func:`safety_filter.integrations.starts.in_certified_set` (``V(x0, T) > delta``): ``starts_in`` of them lie
 in the certified set, ``failures_in`` / ``failures_out`` collided from inside / outside, with
 95% bounds ``collision_upper_95_in`` / ``collision_upper_95_out`` (the filter guarantees nothing
 from outside). For each collision the row, its step, the start's ``V(x0, T)`` and the backup
@@ -52,12 +53,12 @@ sys.path.insert(0, str(ROOT))
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from safety_filter import VectorSafetyFilterWrapper, clopper_pearson_upper  # noqa: E402
-from safety_filter.band import shipped_band  # noqa: E402
-from safety_filter.certificate import write_json_atomic  # noqa: E402
-from safety_filter.filter import SafetyFilter  # noqa: E402
-from safety_filter.pretrained import load_verified  # noqa: E402
-from safety_filter.starts import in_certified_set, sample_certified_starts  # noqa: E402
-from safety_filter.vector import run_first_episodes, vector_pursuit_policy  # noqa: E402
+from safety_filter.filtering.core import SafetyFilter  # noqa: E402
+from safety_filter.integrations.starts import in_certified_set, sample_certified_starts  # noqa: E402
+from safety_filter.integrations.vector import run_first_episodes, vector_pursuit_policy  # noqa: E402
+from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
+from safety_filter.trust.shipped import load_verified  # noqa: E402
+from safety_filter.verification.band import shipped_band  # noqa: E402
 
 MODELS = {"dubins3d-avoid": "hj_envs/Dubins3DAvoid-v0",
           "multi-vehicle-collision": "hj_envs/MultiVehicleCollision-v0"}
@@ -171,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     results = {"episodes": args.episodes, "seed": args.seed, "torch_threads": args.threads,
                "device": "cpu", "platform": platform.platform(), "torch": torch.__version__,
-               "agent": "safety_filter.vector.vector_pursuit_policy (gain 3)", "models": {}}
+               "agent": "safety_filter.integrations.vector.vector_pursuit_policy (gain 3)", "models": {}}
     for name, env_id in MODELS.items():
         results["models"][name] = rec = run(name, env_id, args.episodes, args.seed,
                                                   tuple(args.gammas), tuple(args.holds))

@@ -2,7 +2,7 @@
 
 For each value function -- the four shipped models (``training.load_pretrained``) and the paper's
 published Dubins3D avoid networks, expert and poor (``../shared/reference/deepreach-verification``,
-via ``training.import_reference``) -- it runs :func:`safety_filter.verify` at the paper's setting
+via ``training.import_reference``) -- it runs :func:`safety_filter.verification.verify` at the paper's setting
 (``epsilon = 1e-3``, ``beta = 1e-16``, Euler, ``dt = 0.0025``) with ``method="paper"`` (Algorithm 1
 as published, ``N = 75,683`` per iteration) and ``method="pilot"`` (the default: pilot tests locate
 the level, one confirming test of the exact binomial ``N`` certifies it), one seed after the other,

@@ -2,7 +2,7 @@
 
     python benchmarks/verify_spread.py [--out benchmarks/results/verify_spread.json]
 
-Reads the recorded runs of :func:`safety_filter.verify` at the paper's setting (eps 1e-3,
+Reads the recorded runs of :func:`safety_filter.verification.verify` at the paper's setting (eps 1e-3,
 beta 1e-16) on the published expert and poor Dubins3D avoid networks:
 
 * ``verify_cost_seeds_paper.json`` -- ``method="paper"``, seeds 0-4;

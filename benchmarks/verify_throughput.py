@@ -3,7 +3,8 @@
 For a randomly initialised 3 x 512 SIREN (``training.random_value_function``) on Dubins3D (avoid) and
 on the 9-D multi-vehicle collision system it measures, in one process and with the same thread count:
 
-* ``fast``: :func:`safety_filter.rollout.rollout` -- value and gradient from one analytic pass under
+* ``fast``: :func:`safety_filter.verification.rollout.rollout` -- value and gradient from one analytic pass
+under
   ``no_grad``, decided trajectories dropped at once (failed, or decided either way by the system's
   heading-aware ``target_bounds``), nothing stored;
 * ``baseline``: per step ``x.requires_grad_()``, ``V = vf.value``, ``autograd.grad``, optimal control,
@@ -107,7 +108,7 @@ def baseline_rollout(vf, x0: torch.Tensor, dt: float):
 def bench_system(name: str, states: int, dt: float, seed: int, baseline: bool,
                  repeats: int, clock: str) -> dict:
     from hj_envs.systems import make_system
-    from safety_filter.rollout import RolloutConfig, rollout
+    from safety_filter.verification.rollout import RolloutConfig, rollout
     from training import random_value_function
 
     system = make_system(name)

@@ -104,7 +104,7 @@ def _shipped_names() -> list[str]:
 
 def shipped_certificate(model: str) -> Path | None:
     """The shipped certificate of a shipped model name, or None."""
-    from safety_filter.pretrained import certificate_path
+    from safety_filter.trust.shipped import certificate_path
 
     if Path(model).exists() or model not in _shipped_names():
         return None

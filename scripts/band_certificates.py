@@ -1,7 +1,7 @@
-"""Band certificates of the shipped models (safety_filter.band), and the 9-D filter's episodes.
+"""Band certificates of the shipped models (safety_filter.verification.band), and the 9-D filter's episodes.
 
 For each shipped verified model: the band width ``w = margin + the largest one-step value change``
-(the env's own step, ``safety_filter.band.band_width``), the band certificate at the shipped
+(the env's own step, ``safety_filter.verification.band.band_width``), the band certificate at the shipped
 certificate's ``(epsilon, beta)`` and rollout settings (``certify_band``), written as the sealed
 band file ``safety_filter/certificates/<name>.band.json`` beside the (signed, unchanged)
 certificate. With ``--episodes``: the filtered greedy agent of ``hjr demo --model
@@ -40,8 +40,8 @@ def main(argv=None) -> int:
 
     import hj_envs  # noqa: F401  (registers the envs)
     from hj_envs.envs import ENV_PRESETS
-    from safety_filter.band import band_path, band_width, certify_band, load_band, write_band
-    from safety_filter.pretrained import certificate_path, load_verified
+    from safety_filter.trust.shipped import certificate_path, load_verified
+    from safety_filter.verification.band import band_path, band_width, certify_band, load_band, write_band
 
     out = json.loads(Path(args.json).read_text()) if Path(args.json).is_file() else {}
     out.setdefault("models", {})
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps(out, indent=1))
     if args.episodes:
         from safety_filter import SafetyFilterWrapper, certify_episodes
-        from safety_filter.demo import pursuit_policy
+        from safety_filter.evaluation.demo import pursuit_policy
 
         name = "multi-vehicle-collision"
         vf, cert = load_verified(name)

@@ -42,10 +42,10 @@ def main(argv=None) -> int:
         clopper_pearson_upper,
         verify,
     )
-    from safety_filter.certificate import result_to_dict
-    from safety_filter.demo import pursuit_policy
-    from safety_filter.starts import in_certified_set
-    from safety_filter.vector import run_first_episodes, vector_pursuit_policy
+    from safety_filter.evaluation.demo import pursuit_policy
+    from safety_filter.integrations.starts import in_certified_set
+    from safety_filter.integrations.vector import run_first_episodes, vector_pursuit_policy
+    from safety_filter.verification.result import result_to_dict
     from training.io import load_value_function
 
     vf = load_value_function(args.source)

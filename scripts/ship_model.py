@@ -37,10 +37,11 @@ def main(argv=None) -> int:
                         "discarding; N grows with k: 39,401 for 0, 213,280 for 100)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from safety_filter.certificate import training_state, write_certificate, write_json_atomic
-    from safety_filter.signing import load_private_key
-    from safety_filter.validate import validate
-    from safety_filter.verify import verify
+    from safety_filter.trust.certificate import training_state, write_json_atomic
+    from safety_filter.trust.signing import load_private_key
+    from safety_filter.verification.result import write_certificate
+    from safety_filter.verification.validate import validate
+    from safety_filter.verification.verify import verify
     from training.io import load_value_function, save_value_function
 
     key = load_private_key(args.key)

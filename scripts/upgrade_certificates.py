@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from hjr.loading import load_model
-from safety_filter.certificate import (
+from safety_filter.trust.certificate import (
     SCHEMA,
     SCHEMA_VERSION,
     check_binding,

@@ -1,4 +1,4 @@
-"""Band certificates (safety_filter.band): the band where the filter switches, certified with
+"""Band certificates (safety_filter.verification.band): the band where the filter switches, certified with
 samples of the band alone; a band that fails raises the filter's level inside it."""
 
 import math
@@ -10,15 +10,15 @@ import torch
 from hj_envs.systems import SingleIntegrator, analytic_value_function
 from hj_envs.value import AnalyticValueFunction, ShiftedValueFunction, ValueFunction
 from safety_filter import RolloutConfig, rollout, verify
-from safety_filter.band import (
+from safety_filter.verification.band import (
     certify_band,
     filter_level,
     load_band,
     step_value_change,
     write_band,
 )
-from safety_filter.sampling import sample_level_set
-from safety_filter.scenario import clopper_pearson_upper
+from safety_filter.verification.sampling import sample_level_set
+from safety_filter.verification.scenario import clopper_pearson_upper
 
 T, R = 0.5, 0.25
 FAST = {"rollout_config": RolloutConfig(dt=0.05), "progress": False, "shard_size": 512,
@@ -134,8 +134,8 @@ def test_filter_switches_at_the_band_level():
     import gymnasium as gym
 
     from safety_filter import SafetyFilterWrapper
-    from safety_filter.band import shipped_band, shipped_band_for
-    from safety_filter.pretrained import load_verified
+    from safety_filter.trust.shipped import load_verified
+    from safety_filter.verification.band import shipped_band, shipped_band_for
 
     vf, cert = load_verified("dubins3d-avoid")
     d = float(cert["delta"])
@@ -156,7 +156,7 @@ def test_filter_switches_at_the_band_level():
 
 def test_attach_band_goes_into_the_certificate(tmp_path):
     from safety_filter import load_certificate
-    from safety_filter.band import attach_band
+    from safety_filter.verification.band import attach_band
 
     vf = AnalyticValueFunction(_si(), lambda x, tau: torch.clamp(x.norm(dim=-1) - R, min=0) + 0.1,
                                name="flat-disk-2")
@@ -174,8 +174,8 @@ def test_attach_band_goes_into_the_certificate(tmp_path):
 @pytest.mark.parametrize("name", ["dubins3d-avoid", "dubins3d-reach", "multi-vehicle-collision",
                                   "rocket-landing"])
 def test_shipped_band_files_bind_to_the_shipped_certificates(name):
-    from safety_filter.band import shipped_band
-    from safety_filter.pretrained import load_verified
+    from safety_filter.trust.shipped import load_verified
+    from safety_filter.verification.band import shipped_band
 
     vf, cert = load_verified(name)
     rec = shipped_band(name, cert, vf)

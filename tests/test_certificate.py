@@ -9,7 +9,7 @@ import torch
 from hj_envs.systems import SingleIntegrator, analytic_value_function
 from hj_envs.value import ShiftedValueFunction
 from safety_filter import RolloutConfig, load_certificate, verify
-from safety_filter.certificate import SCHEMA_VERSION, seal
+from safety_filter.trust.certificate import SCHEMA_VERSION, seal
 
 FAST = {"rollout_config": RolloutConfig(dt=0.05), "progress": False, "shard_size": 256,
         "dt_check_samples": 200}
@@ -91,7 +91,7 @@ def test_infinite_delta_is_encoded(tmp_path):
 
 
 def test_wrapper_reads_the_certificate(tmp_path, reach_case):
-    wrapper = pytest.importorskip("safety_filter.wrapper")
+    wrapper = pytest.importorskip("safety_filter.integrations.wrapper")
     vf, res = reach_case
     path = tmp_path / "cert.json"
     res.to_json(path)

@@ -10,9 +10,9 @@ import pytest
 
 from hjr.main import main
 from safety_filter import SafetyFilterWrapper, load_certificate
-from safety_filter.certificate import read_certificate, seal
-from safety_filter.pretrained import certificate_path, load_verified, verified_names
-from safety_filter.signing import PROJECT_PUBLIC_KEY, generate_keypair
+from safety_filter.trust.certificate import read_certificate, seal
+from safety_filter.trust.shipped import certificate_path, load_verified, verified_names
+from safety_filter.trust.signing import PROJECT_PUBLIC_KEY, generate_keypair
 from training import load_pretrained
 
 EDITS = {"delta": -1.0, "epsilon": 0.5, "beta": 0.01, "n_samples": 10,
@@ -135,7 +135,7 @@ def test_audit_separates_float_rounding_from_real_differences():
     from hj_envs.systems import SingleIntegrator, analytic_value_function
     from hj_envs.value import ShiftedValueFunction
     from safety_filter import RolloutConfig, verify
-    from safety_filter.audit import audit
+    from safety_filter.verification.audit import audit
 
     vf = ShiftedValueFunction(analytic_value_function(SingleIntegrator(mode="avoid",
                                                                        horizon=0.5)), 0.05)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from safety_filter import SafetyFilterWrapper
-from safety_filter.pretrained import load_verified
-from safety_filter.starts import in_certified_set, sample_certified_starts
+from safety_filter.integrations.starts import in_certified_set, sample_certified_starts
+from safety_filter.trust.shipped import load_verified
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_filtered_random_agent_meets_the_deadline_from_certified_starts(reach):
 
 def test_rl_report_splits_failures_by_start(reach, tmp_path):
     pytest.importorskip("stable_baselines3")
-    from safety_filter.rl import train_agent
+    from safety_filter.evaluation.rl import train_agent
 
     vf, cert = reach
     rep = train_agent("hj_envs/Dubins3DReach-v0", "PPO", 256, 0, vf, cert, 0.02,
@@ -63,7 +63,7 @@ def test_rl_report_splits_failures_by_start(reach, tmp_path):
 
 def test_batched_sb3_env_classifies_starts(reach):
     pytest.importorskip("stable_baselines3")
-    from safety_filter.sb3 import filtered_vec_env
+    from safety_filter.integrations.sb3 import filtered_vec_env
 
     vf, cert = reach
     venv = filtered_vec_env("hj_envs/Dubins3DReach-v0", 16, vf, cert, margin=0.02, seed=0)

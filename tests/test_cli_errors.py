@@ -88,7 +88,7 @@ def test_unexpected_errors_are_one_line_too(capsys, monkeypatch):
 
 def test_filter_step_before_reset_says_reset_needed():
     from safety_filter import SafetyFilterWrapper
-    from safety_filter.pretrained import load_verified
+    from safety_filter.trust.shipped import load_verified
 
     vf, cert = load_verified("dubins3d-avoid")
     env = SafetyFilterWrapper(gym.make("hj_envs/Dubins3DAvoid-v0"), vf, cert)
@@ -101,7 +101,7 @@ def test_verify_takes_a_shipped_model_name(tmp_path, capsys):
     rc = main(["verify", "dubins3d-avoid", "--epsilon", "0.05", "--beta", "1e-3", "--quiet",
                "--dt-check-samples", "0", "--dt", "0.01", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
-    from safety_filter.certificate import read_certificate
+    from safety_filter.trust.certificate import read_certificate
     from training import load_pretrained
 
     cert = read_certificate(out, load_pretrained("dubins3d-avoid"))

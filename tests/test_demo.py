@@ -6,8 +6,8 @@ import json
 import pytest
 
 from hjr.main import main
-from safety_filter.pretrained import load_verified, verified_names
-from safety_filter.scenario import confirm_plan
+from safety_filter.trust.shipped import load_verified, verified_names
+from safety_filter.verification.scenario import confirm_plan
 
 
 def test_shipped_certificates_bind_to_shipped_weights():

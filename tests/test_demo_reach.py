@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hjr.main import main
-from safety_filter.demo import RandomAgent, ZeroAgent
+from safety_filter.evaluation.demo import RandomAgent, ZeroAgent
 
 
 def _rows(text: str) -> dict[str, dict[str, float]]:
@@ -34,8 +34,8 @@ def _n_certified(text: str) -> tuple[float, int, int]:
 def test_hjr_demo_rocket_table_adds_up(tmp_path, capsys):
     import torch
 
-    from safety_filter.pretrained import load_verified
-    from safety_filter.starts import in_certified_set
+    from safety_filter.integrations.starts import in_certified_set
+    from safety_filter.trust.shipped import load_verified
 
     out = tmp_path / "rocket.png"
     n = 10

@@ -7,9 +7,9 @@ import pytest
 from test_safety_filter_wrapper import avoid_env
 
 from hj_envs.systems import analytic_value_function
-from safety_filter.episodes import certify_episodes
-from safety_filter.scenario import exact_sample_count
-from safety_filter.wrapper import SafetyFilterWrapper
+from safety_filter.evaluation.episodes import certify_episodes
+from safety_filter.integrations.wrapper import SafetyFilterWrapper
+from safety_filter.verification.scenario import exact_sample_count
 
 RIGHT = np.array([1.0, 0.0], dtype=np.float32)
 

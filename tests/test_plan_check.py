@@ -11,9 +11,13 @@ import torch
 
 import hj_envs  # noqa: F401  (registers the env ids)
 from safety_filter import SafetyFilterWrapper
-from safety_filter.filter import SafetyFilter
-from safety_filter.pretrained import load_verified
-from safety_filter.vector import VectorSafetyFilterWrapper, run_first_episodes, vector_pursuit_policy
+from safety_filter.filtering.core import SafetyFilter
+from safety_filter.integrations.vector import (
+    VectorSafetyFilterWrapper,
+    run_first_episodes,
+    vector_pursuit_policy,
+)
+from safety_filter.trust.shipped import load_verified
 
 torch.set_num_threads(1)
 AVOID, MULTI = "hj_envs/Dubins3DAvoid-v0", "hj_envs/MultiVehicleCollision-v0"

@@ -11,7 +11,7 @@ ray = pytest.importorskip("ray")
 
 @pytest.fixture(scope="module")
 def ray_executor():
-    from safety_filter.distributed import RayExecutor
+    from safety_filter.verification.distributed import RayExecutor
 
     started = not ray.is_initialized()
     ex = RayExecutor(num_cpus=2, threads_per_task=1)

@@ -1,4 +1,4 @@
-"""Verification-guided refinement (training.refinement + safety_filter.refinement).
+"""Verification-guided refinement (training.retraining + safety_filter.verification.round_evaluation).
 
 The 2-D single integrator's avoid value is known in closed form (``V = ||x|| - R``: moving straight
 away is optimal, so the true safe set is everything outside the disk, ``1 - pi R^2 / 4`` of the
@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from hj_envs.systems.single_integrator import SingleIntegrator
-from safety_filter.refinement import scenario_evaluator, trajectory_costs
-from safety_filter.rollout import RolloutConfig, rollout
+from safety_filter.verification.rollout import RolloutConfig, rollout
+from safety_filter.verification.round_evaluation import scenario_evaluator, trajectory_costs
 from training import random_value_function
 from training.losses import rollout_bound_loss
-from training.refinement import RefineConfig, RoundEvaluation, refine
+from training.retraining import RefineConfig, RoundEvaluation, refine
 
 ROLL = RolloutConfig(dt=0.02)
 
@@ -141,7 +141,7 @@ def test_refine_rejects_bad_evaluations_and_configs(tmp_path):
 
 def test_hjr_refine_pauses_resumes_and_certifies(tmp_path, capsys):
     from hjr.main import main
-    from safety_filter.certificate import read_certificate
+    from safety_filter.trust.certificate import read_certificate
     from training.io import load_value_function, save_value_function
 
     system = SingleIntegrator(dim=2, mode="avoid")

@@ -6,7 +6,7 @@ import torch
 from hj_envs.integrators import step_tensor
 from hj_envs.systems import SingleIntegrator, analytic_value_function, make_system
 from hj_envs.value import AnalyticValueFunction, ShiftedValueFunction
-from safety_filter.rollout import RolloutConfig, check_dt, rollout
+from safety_filter.verification.rollout import RolloutConfig, check_dt, rollout
 
 
 def _brute_cost(vf, x0, dt, method, exits=False):
@@ -85,7 +85,7 @@ def test_a_reach_rollout_that_leaves_the_domain_first_fails():
     cvf = AnalyticValueFunction(constrained, lambda x, tau: constrained.target(x), name="l")
     for cfg in (RolloutConfig(domain_exit="ignore"), RolloutConfig()):
         assert bool(rollout(cvf, x0, cfg, full=True).failed[0])
-    from safety_filter.refinement import trajectory_costs
+    from safety_filter.verification.round_evaluation import trajectory_costs
 
     tc = trajectory_costs(vf, x0, RolloutConfig(), record_every=50)
     assert bool(tc.failed[0]) and 0 < float(tc.J0[0]) < float("inf")

@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 
 import hj_envs  # noqa: F401
-from safety_filter.rl import EpisodeCostRecorder, SafeRLReport
+from safety_filter.evaluation.rl import EpisodeCostRecorder, SafeRLReport
 
 
 def test_recorder_counts_failures_returns_and_lengths():

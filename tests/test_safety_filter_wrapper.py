@@ -11,7 +11,7 @@ import torch
 from hj_envs import ReachabilityEnv
 from hj_envs.envs import TargetReachTask, Task
 from hj_envs.systems import SingleIntegrator, analytic_value_function
-from safety_filter.wrapper import SafetyFilterWrapper, delta_from_certificate
+from safety_filter.integrations.wrapper import SafetyFilterWrapper, delta_from_certificate
 
 
 class ThroughTheDisk(Task):
@@ -161,8 +161,8 @@ def test_filter_on_dubins3d_ground_truth_stops_every_collision():
     import gymnasium as gym
 
     from hj_envs.ground_truth import load_ground_truth
-    from safety_filter.demo import pursuit_policy
-    from safety_filter.episodes import run_episodes
+    from safety_filter.evaluation.demo import pursuit_policy
+    from safety_filter.evaluation.episodes import run_episodes
 
     fixture = __import__("pathlib").Path(__file__).parent / "fixtures" / "dubins3d-avoid-gt.npz"
     vf = load_ground_truth(fixture)
@@ -221,7 +221,7 @@ def test_expired_backup_plan_restarts_from_a_certified_state(float_path):
     certified set ``V(x, T) > delta``; outside it, tau stays at T and the check repeats each step
     until the state is certified again. The same on the float path and through the core."""
     from hj_envs.value import AnalyticValueFunction
-    from safety_filter.filter import SafetyFilter
+    from safety_filter.filtering.core import SafetyFilter
 
     env, system = avoid_env()
     dt, T = env.task.dt, system.horizon
@@ -269,8 +269,8 @@ def test_backup_plan_saves_a_state_the_stationary_policy_loses(monkeypatch):
 
     import gymnasium as gym
 
-    from safety_filter.demo import pursuit_policy
-    from safety_filter.episodes import run_episodes
+    from safety_filter.evaluation.demo import pursuit_policy
+    from safety_filter.evaluation.episodes import run_episodes
     from training import load_value_function
 
     fix = Path(__file__).parent / "fixtures"
@@ -291,9 +291,9 @@ def test_shipped_multi_vehicle_filter_stops_every_collision_of_the_demo_agent():
     """The shipped 9-D model and certificate: the greedy agent of ``hjr demo`` never collides."""
     import gymnasium as gym
 
-    from safety_filter.demo import pursuit_policy
-    from safety_filter.episodes import run_episodes
-    from safety_filter.pretrained import load_verified
+    from safety_filter.evaluation.demo import pursuit_policy
+    from safety_filter.evaluation.episodes import run_episodes
+    from safety_filter.trust.shipped import load_verified
 
     vf, cert = load_verified("multi-vehicle-collision")
     env = SafetyFilterWrapper(gym.make("hj_envs/MultiVehicleCollision-v0"), vf, cert, margin=0.02)

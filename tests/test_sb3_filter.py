@@ -11,16 +11,16 @@ import torch
 
 import hj_envs  # noqa: F401  (registers the env ids)
 from safety_filter import SafetyFilterWrapper
-from safety_filter.demo import pursuit_policy
-from safety_filter.filter import SafetyFilter
-from safety_filter.pretrained import load_verified
+from safety_filter.evaluation.demo import pursuit_policy
+from safety_filter.filtering.core import SafetyFilter
+from safety_filter.trust.shipped import load_verified
 
 sb3 = pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.buffers import ReplayBuffer  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.logger import KVWriter, Logger  # noqa: E402
 
-from safety_filter.sb3 import (  # noqa: E402
+from safety_filter.integrations.sb3 import (  # noqa: E402
     AppliedActionReplayBuffer,
     NativeVecEnv,
     SafetyStatsCallback,
@@ -282,7 +282,7 @@ def test_applied_action_buffer_needs_applied_actions():
 
 
 def test_single_and_vector_wrappers_share_the_filter_keys(avoid_model):
-    from safety_filter.vector import VectorSafetyFilterWrapper
+    from safety_filter.integrations.vector import VectorSafetyFilterWrapper
 
     vf, cert = avoid_model
     single = SafetyFilterWrapper(gym.make(AVOID), vf, cert)
@@ -397,7 +397,7 @@ def test_sac_single_env_path_stores_the_applied_action(avoid_model):
 
 def test_train_agent_takes_algo_kwargs_and_extra_callbacks(avoid_model):
     """``algo_kwargs`` reach the SB3 algorithm; ``callback`` runs beside the safety callback."""
-    from safety_filter.rl import train_agent
+    from safety_filter.evaluation.rl import train_agent
 
     vf, cert = avoid_model
 

@@ -12,16 +12,16 @@ import torch
 
 import hj_envs  # noqa: F401  (registers the env ids)
 from safety_filter import SafetyFilterWrapper
-from safety_filter.band import step_value_change
-from safety_filter.filter import SafetyFilter
-from safety_filter.pretrained import load_verified
-from safety_filter.projection import project_halfspace_box
-from safety_filter.safe_rl import CostEnv, CostInfoEnv, VectorCostEnv, VectorCostInfoEnv
-from safety_filter.vector import (
+from safety_filter.filtering.core import SafetyFilter
+from safety_filter.filtering.projection import project_halfspace_box
+from safety_filter.integrations.safe_rl import CostEnv, CostInfoEnv, VectorCostEnv, VectorCostInfoEnv
+from safety_filter.integrations.vector import (
     VectorSafetyFilterWrapper,
     run_first_episodes,
     vector_pursuit_policy,
 )
+from safety_filter.trust.shipped import load_verified
+from safety_filter.verification.band import step_value_change
 
 torch.set_num_threads(1)
 AVOID = "hj_envs/Dubins3DAvoid-v0"

@@ -8,7 +8,7 @@ import torch
 import hj_envs  # noqa: F401  (registers the env ids)
 from hj_envs.systems import make_system, system_from_spec
 from hj_envs.value import AnalyticValueFunction
-from safety_filter.rollout import RolloutConfig, rollout
+from safety_filter.verification.rollout import RolloutConfig, rollout
 from training.losses import hjb_residual
 
 

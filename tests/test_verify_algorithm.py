@@ -45,7 +45,7 @@ def _unsafe_fraction_avoid(c, delta):
 @pytest.mark.parametrize("method", ["paper", "pilot"])
 @pytest.mark.parametrize("c", [0.0, 0.15, -0.1])
 def test_exact_and_shifted_analytic_avoid(c, method):
-    from safety_filter.scenario import confirm_plan
+    from safety_filter.verification.scenario import confirm_plan
 
     _, vf = _si("avoid")
     res = verify(ShiftedValueFunction(vf, c) if c else vf, EPS, BETA, seed=0, method=method,
@@ -172,7 +172,7 @@ def test_robust_k_accepts_k_failures_and_states_its_tail():
     _, vf = _si("reach")
     res = verify(ShiftedValueFunction(vf, -0.1), EPS, BETA, seed=4, robust_k=3, method="paper",
                  **FAST)
-    from safety_filter.scenario import binomial_cdf, exact_sample_count
+    from safety_filter.verification.scenario import binomial_cdf, exact_sample_count
 
     assert res.sample_method == "exact" and res.robust_k == 3
     assert res.n_samples == exact_sample_count(EPS, BETA, k=3, iterations=20)
@@ -245,7 +245,7 @@ def test_failed_dt_check_is_recorded_and_flagged():
 
 
 def test_proposal_rank_leaves_half_the_discards_for_the_final_test():
-    from safety_filter.algorithm import proposal_rank
+    from safety_filter.verification.algorithm import proposal_rank
 
     assert proposal_rank(0, 10_000, 500) == 0  # k = 0: the published rule, the largest failure
     assert proposal_rank(100, 213_280, 213_280) == 50  # a full test: k / 2

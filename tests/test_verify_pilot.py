@@ -9,7 +9,7 @@ import pytest
 from hj_envs.systems import SingleIntegrator, analytic_value_function
 from hj_envs.value import ShiftedValueFunction
 from safety_filter import RolloutConfig, load_certificate, verify
-from safety_filter.scenario import binomial_cdf, confirm_plan
+from safety_filter.verification.scenario import binomial_cdf, confirm_plan
 
 EPS, BETA = 0.02, 1e-3
 FAST = {"rollout_config": RolloutConfig(dt=0.05), "progress": False, "shard_size": 128,
@@ -56,8 +56,8 @@ def test_levels_monotone_confirm_fresh_and_last_test_certifies(mode, c):
 
 
 def test_every_test_draws_its_own_seeds():
-    from safety_filter.algorithm import PILOT_KEY
-    from safety_filter.shards import shard_tasks
+    from safety_filter.verification.algorithm import PILOT_KEY
+    from safety_filter.verification.shards import shard_tasks
 
     seeds = set()
     for i in range(6):
@@ -124,7 +124,7 @@ def test_pilot_journal_resumes_to_the_same_result(tmp_path):
 
 
 def test_certificate_records_method_and_old_certificates_read_as_paper(tmp_path):
-    from safety_filter.pretrained import certificate_path
+    from safety_filter.trust.shipped import certificate_path
 
     res = verify(_vf(), EPS, BETA, seed=1, **FAST)
     res.to_json(tmp_path / "c.json")
@@ -137,7 +137,7 @@ def test_certificate_records_method_and_old_certificates_read_as_paper(tmp_path)
 
 
 def test_method_arguments_repeat_the_run():
-    from safety_filter.verify import method_arguments
+    from safety_filter.verification.verify import method_arguments
 
     vf = _vf("reach", -0.1)
     a = verify(vf, EPS, BETA, seed=9, pilot_samples=40, slack=0.2, focus=0.02, **FAST)

@@ -98,7 +98,7 @@ def test_validate_refined_measures_the_failure_rate_of_the_refined_set(refined):
     import math
 
     from safety_filter import rollout
-    from safety_filter.validate import validate_refined
+    from safety_filter.verification.validate import validate_refined
 
     truth, poor, res = refined
     cfg = RolloutConfig(dt=0.05)

@@ -1,10 +1,10 @@
-"""Sample counts and binomial statements of safety_filter.scenario (acceptance 1 and 7)."""
+"""Sample counts and binomial statements of safety_filter.verification.scenario (acceptance 1 and 7)."""
 
 import math
 
 import pytest
 
-from safety_filter.scenario import (
+from safety_filter.verification.scenario import (
     binomial_cdf,
     clopper_pearson_upper,
     exact_sample_count,

@@ -18,7 +18,7 @@ import pytest
 from hj_envs.systems import SingleIntegrator, analytic_value_function
 from hj_envs.value import ShiftedValueFunction
 from safety_filter import RolloutConfig, verify
-from safety_filter.scenario import binomial_cdf
+from safety_filter.verification.scenario import binomial_cdf
 
 EPS, BETA, RUNS = 0.05, 0.05, 400
 T, R, C = 0.5, 0.6, 0.15
@@ -80,9 +80,9 @@ def test_the_harness_catches_an_unsound_certificate(vf):
     exceeded when this was written)."""
     import torch
 
-    from safety_filter.algorithm import TestContext, run_pilot
-    from safety_filter.executors import local_executor
-    from safety_filter.scenario import ConfirmPlan
+    from safety_filter.verification.algorithm import TestContext, run_pilot
+    from safety_filter.verification.executors import local_executor
+    from safety_filter.verification.scenario import ConfirmPlan
 
     plan = ConfirmPlan(n=8, epsilon=EPS, confirm_epsilon=EPS, slack=0.0, max_between=0,
                        robust_k=0, tests=8, bound=8 * (1 - EPS) ** 8)
@@ -125,8 +125,8 @@ def test_the_harness_catches_discards_without_their_sample_count(vf):
     sees far more exceedances than the allowance."""
     import torch
 
-    from safety_filter.algorithm import TestContext, run_paper
-    from safety_filter.executors import local_executor
+    from safety_filter.verification.algorithm import TestContext, run_paper
+    from safety_filter.verification.executors import local_executor
 
     exceed = 0
     for seed in range(RUNS):

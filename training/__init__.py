@@ -9,7 +9,7 @@ Public API::
     vf = training.load_pretrained("dubins3d-avoid")     # shipped: dubins3d-avoid, dubins3d-reach,
                                                         # single-integrator
     vf = import_reference(".../deepreach-verification/dubins3d-avoid-poor")  # published nets
-    res = training.refine(vf, safety_filter.refinement.scenario_evaluator(), "runs/refine")
+    res = training.refine(vf, safety_filter.verification.round_evaluation.scenario_evaluator(), "runs/refine")
                                                         # verification-guided refinement
 
 Command line: ``hjr train SYSTEM --preset cpu --out DIR [--resume] [--FIELD VALUE ...]`` and
@@ -17,7 +17,7 @@ Command line: ``hjr train SYSTEM --preset cpu --out DIR [--resume] [--FIELD VALU
 :mod:`training.value_function` (encoding, parameterisations, fast gradient),
 :mod:`training.losses`, :mod:`training.sampling`, :mod:`training.config` (config + presets),
 :mod:`training.loop`, :mod:`training.checkpoint`, :mod:`training.io`, :mod:`training.reference`,
-:mod:`training.evaluate`, :mod:`training.refinement`.
+:mod:`training.evaluate`, :mod:`training.retraining`.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ _LAZY = {
     "train": "training.loop", "TrainResult": "training.loop",
     "TrainConfig": "training.config", "preset": "training.config", "PRESETS": "training.config",
     "load_pretrained": "training.pretrained",
-    "refine": "training.refinement", "RefineConfig": "training.refinement",
-    "RefineResult": "training.refinement", "RoundEvaluation": "training.refinement",
+    "refine": "training.retraining", "RefineConfig": "training.retraining",
+    "RefineResult": "training.retraining", "RoundEvaluation": "training.retraining",
 }
 
 

@@ -109,7 +109,7 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
     def reset_rows(self, rows: np.ndarray | list[int]) -> np.ndarray:
         """Reset the sub-envs ``rows`` now (each from its own generator, continuing its stream) and
         clear their pending autoreset; returns their new observations ``[len(rows), n]`` (float32).
-        For same-step autoreset (stable-baselines3's ``VecEnv``, :mod:`safety_filter.sb3`)."""
+        For same-step autoreset (stable-baselines3's ``VecEnv``, :mod:`safety_filter.integrations.sb3`)."""
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
         if rows.size and (rows.min() < 0 or rows.max() >= self.num_envs):
             raise ValueError(f"rows must lie in [0, {self.num_envs}), got {rows.tolist()}")

@@ -24,8 +24,8 @@ from hjr.loading import add_system_arguments, load_model, shipped_certificate, s
 
 def _cmd_audit(args: argparse.Namespace) -> int:
     from hj_envs.cpu import set_threads
-    from safety_filter.audit import audit
-    from safety_filter.certificate import read_certificate
+    from safety_filter.trust.certificate import read_certificate
+    from safety_filter.verification.audit import audit
 
     set_threads(args.threads)
     cert_path, model, key = args.certificate, args.model, args.public_key

@@ -3,7 +3,7 @@
 Avoid models (dubins3d-avoid, multi-vehicle-collision): the agent steers each car straight at its
 goal (pure pursuit), so on ``Dubins3DAvoid-v0`` it drives into the obstacle and on
 ``MultiVehicleCollision-v0`` the cars meet in the centre. The same agent behind
-:class:`~safety_filter.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
+:class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
 collisions, successes and interventions and saves a picture of the paths.
 
 Reach models (rocket-landing, dubins3d-reach): the agent ignores the goal: ``--agent random``
@@ -56,7 +56,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import torch
 
     from hj_envs.envs import ENV_PRESETS
-    from safety_filter.pretrained import load_verified
+    from safety_filter.trust.shipped import load_verified
 
     # single-state value queries: a thread pool only adds contention (it stalls on a busy core)
     torch.set_num_threads(1)
@@ -70,13 +70,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _band(args: argparse.Namespace, certificate, vf):
     if not args.band:
         return False
-    from safety_filter.band import shipped_band
+    from safety_filter.verification.band import shipped_band
 
     return (shipped_band(args.model, certificate, vf) or {}).get("band") or False
 
 
 def _certify(args: argparse.Namespace, safe_env, policy) -> None:
-    from safety_filter.episodes import certify_episodes
+    from safety_filter.evaluation.episodes import certify_episodes
 
     cert = certify_episodes(safe_env, policy, args.certify_episodes, args.beta,
                             seed=args.seed + 1_000_000)
@@ -88,8 +88,8 @@ def _certify(args: argparse.Namespace, safe_env, policy) -> None:
 def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     import gymnasium as gym
 
-    from safety_filter.demo import plot_demo, pursuit_policy, run_episodes
-    from safety_filter.wrapper import SafetyFilterWrapper
+    from safety_filter.evaluation.demo import plot_demo, pursuit_policy, run_episodes
+    from safety_filter.integrations.wrapper import SafetyFilterWrapper
 
     raw_env = gym.make(env_id)
     policy = pursuit_policy(raw_env)
@@ -125,10 +125,10 @@ def _demo_reach(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     import gymnasium as gym
     import numpy as np
 
-    from safety_filter.demo import REACH_AGENTS, plot_reach_demo, run_reach_episodes
-    from safety_filter.scenario import clopper_pearson_upper
-    from safety_filter.starts import in_certified_set, sample_certified_starts
-    from safety_filter.wrapper import SafetyFilterWrapper
+    from safety_filter.evaluation.demo import REACH_AGENTS, plot_reach_demo, run_reach_episodes
+    from safety_filter.integrations.starts import in_certified_set, sample_certified_starts
+    from safety_filter.integrations.wrapper import SafetyFilterWrapper
+    from safety_filter.verification.scenario import clopper_pearson_upper
 
     band = _band(args, certificate, vf)
     safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,

@@ -68,7 +68,7 @@ def _delta(args: argparse.Namespace, learned=None) -> float | None:
         if "delta" not in record:
             raise ValueError(f"{args.certificate} has no 'delta'")
         if "schema" in record:  # a verification certificate: check it and its binding
-            from safety_filter.certificate import check_record
+            from safety_filter.trust.certificate import check_record
 
             return float(check_record(record, args.certificate, learned)["delta"])
         return float(record["delta"])  # a bare {"delta": ...} record

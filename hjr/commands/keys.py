@@ -12,7 +12,7 @@ from pathlib import Path
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
-    from safety_filter.signing import generate_keypair, key_id, load_public_key
+    from safety_filter.trust.signing import generate_keypair, key_id, load_public_key
 
     private, public = generate_keypair(args.out, args.public_out)
     print(f"private key {private} (keep it secret), public key {public}, key id "
@@ -21,7 +21,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 
 def _cmd_sign(args: argparse.Namespace) -> int:
-    from safety_filter.certificate import sign_certificate, write_json_atomic
+    from safety_filter.trust.certificate import sign_certificate, write_json_atomic
 
     record = json.loads(Path(args.certificate).read_text())
     signed = sign_certificate(record, args.key, where=args.certificate)

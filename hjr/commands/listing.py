@@ -9,7 +9,7 @@ import json
 def _cmd_list(args: argparse.Namespace) -> int:
     from hj_envs.envs import ENV_PRESETS
     from hj_envs.systems import SYSTEMS, make_system
-    from safety_filter.pretrained import verified_names
+    from safety_filter.trust.shipped import verified_names
 
     env_ids = {sys_name: env_id for sys_name, _, env_id in ENV_PRESETS.values()}
     shipped = set(verified_names())

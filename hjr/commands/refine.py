@@ -7,7 +7,7 @@
 Each round verifies the current model at the reduced setting (``--round-epsilon``,
 ``--round-beta``), rolls out ``--probes`` states, and trains ``--steps-per-round`` steps with
 collocation points around the failing states and in the band between the verified level and the
-learned one, plus the rollout supervision loss (:mod:`training.refinement`). The best model by
+learned one, plus the rollout supervision loss (:mod:`training.retraining`). The best model by
 certified volume is kept in ``DIR/best``; when the loop stops (no growth for ``--patience``
 rounds, or ``--rounds`` done) the best round and the input model are verified at
 ``--epsilon``/``--beta`` (the per-round choice is made at the reduced setting, which is noisy), the
@@ -47,7 +47,7 @@ def _table(history: list[dict]) -> str:
 
 def _cmd_refine(args: argparse.Namespace) -> int:
     from hj_envs.cpu import set_threads
-    from training.refinement import RefineConfig, refine
+    from training.retraining import RefineConfig, refine
     from training.value_function import NeuralValueFunction
 
     for name in ("epsilon", "beta", "round_epsilon", "round_beta"):
@@ -58,7 +58,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         raise CLIError(f"--probes must be >= 2, got {args.probes}")
     key = None
     if args.sign:
-        from safety_filter.signing import load_private_key
+        from safety_filter.trust.signing import load_private_key
 
         key = load_private_key(args.sign)
     set_threads(args.threads)
@@ -71,8 +71,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                        "so the rollout supervision does not apply")
     config = RefineConfig(**{k: getattr(args, k) for k in _CONFIG_ARGS},
                           progress=not args.quiet)
-    from safety_filter.refinement import scenario_evaluator
-    from safety_filter.rollout import RolloutConfig
+    from safety_filter.verification.rollout import RolloutConfig
+    from safety_filter.verification.round_evaluation import scenario_evaluator
 
     rollout = RolloutConfig(dt=args.dt, integrator=args.integrator, domain_exit=args.domain_exit)
     evaluate = scenario_evaluator(epsilon=args.round_epsilon, beta=args.round_beta,
@@ -94,9 +94,9 @@ def _cmd_refine(args: argparse.Namespace) -> int:
 
 
 def _certify(args: argparse.Namespace, res, rollout, key) -> int:
-    from safety_filter.certificate import write_certificate
-    from safety_filter.refinement import certify_final
-    from safety_filter.validate import validate
+    from safety_filter.verification.result import write_certificate
+    from safety_filter.verification.round_evaluation import certify_final
+    from safety_filter.verification.validate import validate
     from training.io import save_value_function
 
     vf, result, chosen, volumes = certify_final(res, args.epsilon, args.beta, args.seed,
@@ -124,7 +124,7 @@ def _certify(args: argparse.Namespace, res, rollout, key) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from training.refinement import RefineConfig
+    from training.retraining import RefineConfig
 
     d = RefineConfig()
     p = sub.add_parser("refine", help="verification-guided refinement of a value network",

@@ -5,7 +5,8 @@
     hjr rl dubins3d-avoid --n-envs 16 --compare --timesteps 200000 --out runs/rl-d3a-16
 
 ``--n-envs K`` (K > 1) trains on the native batched env (one torch step for all K rows, the
-batched filter core; :class:`safety_filter.sb3.NativeVecEnv`); ``--n-envs 1`` on one Gymnasium env
+batched filter core; :class:`safety_filter.integrations.sb3.NativeVecEnv`); ``--n-envs 1`` on one Gymnasium
+env
 behind ``SafetyFilterWrapper``. Either way SB3's logger gets the filter's intervention rate, the
 cost rate and the failed episodes (``safety/...``; TensorBoard under ``--out`` when installed).
 
@@ -50,12 +51,12 @@ def _resolve_env(name: str) -> tuple[str, str | None]:
 
 def _filter_model(args: argparse.Namespace, preset: str | None):
     """``(value function, certificate)`` for the filter, matched to the env."""
-    from safety_filter.pretrained import load_verified, verified_names
+    from safety_filter.trust.shipped import load_verified, verified_names
 
     model = args.model or preset
     if args.certificate:
         from hjr.loading import load_model
-        from safety_filter.certificate import read_certificate
+        from safety_filter.trust.certificate import read_certificate
 
         if not args.model:
             raise CLIError("--certificate needs --model (the model it was issued for)")
@@ -110,7 +111,7 @@ def _cmd_rl(args: argparse.Namespace) -> int:
     if any(runs):
         vf, cert = _filter_model(args, preset)
     from hj_envs.cpu import set_threads
-    from safety_filter.rl import AgentInterrupted, train_agent
+    from safety_filter.evaluation.rl import AgentInterrupted, train_agent
 
     set_threads(args.threads)
     out = Path(args.out) if args.out else None

@@ -38,7 +38,7 @@ def _check_args(args: argparse.Namespace):
         raise CLIError(f"--threads must be >= 0 (0: auto), got {args.threads}")
     if not args.sign:
         return None
-    from safety_filter.signing import load_private_key
+    from safety_filter.trust.signing import load_private_key
 
     return load_private_key(args.sign)  # a bad key fails now, not after the verification
 
@@ -52,10 +52,11 @@ def _warn_training_state(state: dict | None) -> None:
 
 def _cmd_verify(args: argparse.Namespace) -> int:
     from hj_envs.cpu import set_threads
-    from safety_filter.certificate import training_state, write_certificate
-    from safety_filter.rollout import RolloutConfig
-    from safety_filter.validate import validate
-    from safety_filter.verify import verify
+    from safety_filter.trust.certificate import training_state
+    from safety_filter.verification.result import write_certificate
+    from safety_filter.verification.rollout import RolloutConfig
+    from safety_filter.verification.validate import validate
+    from safety_filter.verification.verify import verify
 
     key = _check_args(args)
     set_threads(args.threads)
@@ -82,7 +83,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         raise
     result.extra["training_state"] = state
     if args.band and result.certified:
-        from safety_filter.band import attach_band
+        from safety_filter.verification.band import attach_band
 
         attach_band(result, vf, margin=args.band_margin, width=args.band_width,
                     epsilon=args.band_epsilon, executor=executor, shard_size=args.shard_size,
@@ -102,8 +103,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _refined(args: argparse.Namespace, vf, config, executor) -> int:
-    from safety_filter.certificate import write_json_atomic
-    from safety_filter.refined import refined_verify
+    from safety_filter.trust.certificate import write_json_atomic
+    from safety_filter.verification.refined import refined_verify
 
     res = refined_verify(vf, args.epsilon, args.beta, args.seed, bins=args.refined,
                          n_train=args.refined_train, target=args.refined_target,
@@ -122,7 +123,7 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
     print(res.guarantee)
     out = res.to_dict()
     if args.validate and any(r.certified for r in res.bins):
-        from safety_filter.validate import validate_refined
+        from safety_filter.verification.validate import validate_refined
 
         report = validate_refined(vf, res, args.validate, args.seed, device=args.device,
                                   progress=not args.quiet)

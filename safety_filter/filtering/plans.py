@@ -1,0 +1,124 @@
+"""Plan checks: simulate each backup plan as it starts, and rescue the rows whose plan fails.
+
+**plan checks** (``plan_check=H``, avoid filters, any mode): every backup plan is simulated
+as it starts, at the env's step and integrator, for ``H`` plan horizons with a restart after
+each (:meth:`PlanChecks.plan_safe`); a plan that fails gets a rescue action whose next
+state's plan passes (:meth:`PlanChecks.check_plans`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+
+from safety_filter.filtering.info import FilterInfo
+
+__all__ = ["PLAN_EXPIRY_RTOL", "PlanChecks"]
+
+#: a plan has run its horizon when ``elapsed >= T * (1 - PLAN_EXPIRY_RTOL)`` (rounding of ``s + dt``)
+PLAN_EXPIRY_RTOL = 1e-9
+
+
+class PlanChecks:
+    """Plan checks of :class:`~safety_filter.filtering.core.SafetyFilter`: a mixin that reads the
+    filter's system, value function, levels and primitives (the module docstring states the rule)."""
+
+    # ------------------------------------------------------------------ plan checks
+    def plan_steps(self) -> int:
+        """``K``: env steps of one backup plan (``s = 0, dt, ..`` until ``s >= T``)."""
+        return max(1, math.ceil(float(self.system.horizon) / self.dt * (1.0 - PLAN_EXPIRY_RTOL)))
+
+    def plan_safe(self, states: torch.Tensor, horizons: int | None = None) -> torch.Tensor:
+        """``[R, n] -> [R]`` bool: the backup plan started at ``states`` (``s = 0``) stays out of
+        the target for ``horizons`` plan horizons (default ``plan_check``), simulated exactly as
+        the filter would run it: at each of ``K = plan_steps()`` env steps the action
+        :meth:`safe_action` at ``tau = T - k dt``, one env step by :meth:`lookahead` (the env's
+        integrator and step, in ``states``' dtype), and ``l(x_k) > 0`` at every step (the env's
+        own failure test); after ``K`` steps the plan restarts at ``s = 0`` (as the filter
+        restarts a plan that ran its horizon). ``R`` value-and-gradient calls per step."""
+        h = int(self.plan_check if horizons is None else horizons)
+        k_plan, horizon = self.plan_steps(), float(self.system.horizon)
+        with torch.no_grad():
+            ok = self.system.target(states) > 0
+            idx = torch.nonzero(ok).flatten()  # rows still out of the target, and their states
+            x = states[idx]
+            for k in range(k_plan * h):
+                if not idx.numel():
+                    break
+                a = self.safe_action(x, max(horizon - (k % k_plan) * self.dt, 0.0))
+                x = self.lookahead(x, self.control_of(a))
+                out = self.system.target(x) > 0
+                ok[idx[~out]] = False
+                x, idx = x[out], idx[out]
+        return ok
+
+    def rescue_candidates(self, backup: torch.Tensor) -> list[torch.Tensor]:
+        """Actions tried, in order, where a plan fails its simulation: the backup action itself
+        (``[R, m]``), then the corners of ``[-1, 1]^m`` (when ``2^m <= 16``; else the two
+        opposite corners ``-1`` and ``+1``)."""
+        m = backup.shape[1]
+        corners = (itertools.product((-1.0, 1.0), repeat=m) if 2 ** m <= 16
+                   else ((-1.0,) * m, (1.0,) * m))
+        return [backup] + [torch.tensor(c, dtype=backup.dtype, device=backup.device)
+                           .expand_as(backup) for c in corners]
+
+    def check_plans(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
+                    ) -> FilterInfo:
+        """Plan checks on one filtered batch (``plan_check > 0``; ``info`` is updated in place).
+
+        The rows where a plan starts now (a backup applied with no plan before, a restart, or a
+        plan that ran out outside the certified set) are simulated from the current state
+        (:meth:`plan_safe`, ``plan_check`` horizons). A passing plan runs as usual; where it ran
+        out outside the certified set it restarts (``restarted``) instead of running without a
+        guarantee. Where the plan fails, the first of :meth:`rescue_candidates` whose next state
+        is out of the target and whose plan from there passes its simulation is applied instead
+        (``rescued``; the plan is dropped, so the next step starts a checked plan if the agent's
+        action fails again); if none passes, the backup stays, a best effort (``plan_unsafe``).
+        What it adds to the certificate: for a deterministic env (no disturbance input) the
+        simulation is the trajectory the filter will follow if the agent's actions keep failing,
+        so each plan it starts is safe for ``plan_check`` horizons by computation, state by state,
+        where the certificate bounds the failing fraction of the set by volume only."""
+        fresh = torch.isfinite(info.backup_tau) & (torch.isnan(elapsed) | info.restarted
+                                                   | info.expired)
+        rows = torch.nonzero(fresh).flatten()
+        if not rows.numel():
+            return info
+        x = states[rows]
+        ok = self.plan_safe(x)
+        # ran out outside the set, but its plan passes: a restart. Its action is already
+        # u*(x, grad V(x, T)) (the expired rule's tau = T), the restarted plan's first action.
+        revive = rows[ok & info.expired[rows]]
+        info.expired[revive] = False
+        info.restarted[revive] = True
+        info.plan_elapsed[revive] = self.dt
+        bad = rows[~ok]
+        if bad.numel():
+            xb = states[bad]
+            done = torch.zeros(bad.numel(), dtype=torch.bool, device=states.device)
+            for cand in self.rescue_candidates(info.applied_action[bad]):
+                todo = torch.nonzero(~done).flatten()
+                if not todo.numel():
+                    break
+                x1 = self.lookahead(xb[todo], self.control_of(cand[todo]))
+                with torch.no_grad():
+                    good = self.system.target(x1) > 0
+                if good.any():
+                    good[good.clone()] = self.plan_safe(x1[good])
+                sel = todo[good]
+                info.applied_action[bad[sel]] = cand[sel]
+                done[sel] = True
+            nan = float("nan")
+            saved = bad[done]
+            info.rescued[saved] = True
+            info.plan_elapsed[saved] = nan
+            info.backup_tau[saved] = nan
+            info.restarted[saved] = False
+            info.expired[saved] = False
+            info.plan_unsafe[bad[~done]] = True
+        return info
+
+    def _checked(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
+                 ) -> FilterInfo:
+        return self.check_plans(states, elapsed, info) if self.plan_check else info
