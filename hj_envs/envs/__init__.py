@@ -1,7 +1,7 @@
 """Gymnasium envs for reachability systems."""
 
 from hj_envs.envs.core import ReachabilityEnv
-from hj_envs.envs.presets import ENV_PRESETS, build_preset
+from hj_envs.envs.presets import ENV_DEFAULTS, ENV_PRESETS, build_preset
 from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, TargetReachTask, Task
 from hj_envs.envs.vector import ReachabilityVectorEnv
 
@@ -27,5 +27,5 @@ def register_envs() -> None:
             entry_point="hj_envs.envs.core:ReachabilityEnv",
             vector_entry_point="hj_envs.envs.vector:ReachabilityVectorEnv",
             max_episode_steps=steps,
-            kwargs={"preset": preset},
+            kwargs={"preset": preset, **ENV_DEFAULTS.get(preset, {})},
         )

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from hj_envs.envs.disturbances import RANDOM_PERIOD, SEED_TAG, make_disturbance
 from hj_envs.envs.presets import build_preset
 from hj_envs.envs.tasks import Task
 from hj_envs.integrators import INTEGRATORS
@@ -51,8 +52,11 @@ class ReachabilityEnv(gym.Env):
     """A reachability system driven by a task.
 
     ## Dynamics
-    The system's own ``dx/dt = f(x) + G(x) u`` (``env.unwrapped.system``), integrated with a
-    fixed step ``task.dt`` (RK4 by default) and the action held over the step.
+    The system's own ``dx/dt = f(x) + G(x) u (+ E(x) d)`` (``env.unwrapped.system``), integrated
+    with a fixed step ``task.dt`` (RK4 by default) and the action (and disturbance) held over the
+    step. Systems with a disturbance input take ``disturbance=`` (:mod:`hj_envs.envs.disturbances`:
+    ``"none"``, ``"random"``, ``"adversarial"`` or a callable ``(state, t) -> d``); the applied
+    ``d`` is ``info["disturbance"]`` (zeros with ``"none"``).
 
     ## Action space
     ``Box(-1, 1, (m,), float32)``, mapped affinely to the control bounds (e.g. ``[-1.1, 1.1]`` rad/s
@@ -86,7 +90,11 @@ class ReachabilityEnv(gym.Env):
     * ``system_params``: overrides of the preset system's parameters;
     * ``integrator``: ``"rk4"`` or ``"euler"``; ``substeps``: integration steps per env step;
     * ``terminate_on_failure``: end the episode on entering the failure set (default True);
-    * ``render_mode``: ``"rgb_array"`` or ``"human"``.
+    * ``render_mode``: ``"rgb_array"`` or ``"human"``;
+    * ``disturbance``, ``disturbance_period`` (seconds, ``"random"``),
+      ``disturbance_value_function`` (``"adversarial"``; default: the system's registered
+      adversary): see :mod:`hj_envs.envs.disturbances`. The random signal's generator is seeded
+      by ``reset(seed=...)`` on a stream of its own, so initial states do not depend on it.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
@@ -102,6 +110,9 @@ class ReachabilityEnv(gym.Env):
         substeps: int = 1,
         terminate_on_failure: bool = True,
         render_mode: str | None = None,
+        disturbance: Any = "none",
+        disturbance_period: float = RANDOM_PERIOD,
+        disturbance_value_function: Any = None,
     ):
         if preset is not None:
             if system is not None or task is not None:
@@ -132,6 +143,10 @@ class ReachabilityEnv(gym.Env):
         self._steps = 0
         self._progress = 0.0
         self._renderer = None
+        self.disturbance = make_disturbance(system, disturbance, period=disturbance_period,
+                                            value_function=disturbance_value_function)
+        self._d_zero = np.zeros(system.disturbance_dim)
+        self._d_rng: np.random.Generator | None = None
 
     # ------------------------------------------------------------------ state access
     @property
@@ -169,6 +184,10 @@ class ReachabilityEnv(gym.Env):
         self._s = self.system.wrap_columns(x.tolist())
         self._steps = 0
         self._progress = float(self.task.progress(self._s, FloatOps))
+        if self.disturbance is not None:
+            if seed is not None or self._d_rng is None:
+                self._d_rng = np.random.default_rng(None if seed is None else (int(seed), SEED_TAG))
+            self.disturbance.reset_rows(np.zeros(1, dtype=np.int64), [self._d_rng])
         if self.render_mode == "human":
             self.render()
         failure = bool(self.task.failure(self._s, FloatOps))
@@ -196,8 +215,13 @@ class ReachabilityEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         u = self.control_of(action)
         s = self._s
+        d = None
+        if self.disturbance is not None:
+            d = self.disturbance(np.asarray([s], dtype=np.float64),
+                                 np.asarray([self._steps * self.task.dt]),
+                                 np.asarray([self.time_to_go]))[0].tolist()
         for _ in range(self.substeps):
-            s = self._integrate(self.system, s, u, self._h, FloatOps)
+            s = self._integrate(self.system, s, u, self._h, FloatOps, d)
         self._s = s
         self._steps += 1
         task = self.task
@@ -215,6 +239,8 @@ class ReachabilityEnv(gym.Env):
         terminated = success or out or missed or (failure and self.terminate_on_failure)
         info = self._info(cost=1.0 if failure else 0.0, success=success, failure=failure,
                           out_of_bounds=out)
+        if self.system.disturbance_set is not None:
+            info["disturbance"] = self._d_zero.copy() if d is None else np.asarray(d)
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), bool(terminated), False, info

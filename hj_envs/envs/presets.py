@@ -9,7 +9,7 @@ from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, TargetRea
 from hj_envs.system import ControlAffineSystem
 from hj_envs.systems import make_system
 
-__all__ = ["ENV_PRESETS", "build_preset"]
+__all__ = ["ENV_DEFAULTS", "ENV_PRESETS", "build_preset"]
 
 
 def _dubins_reach_task(system: ControlAffineSystem) -> Task:
@@ -27,10 +27,20 @@ def _rocket_task(system: ControlAffineSystem) -> Task:
 #: preset name -> (system registry name, task builder, env id)
 ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] = {
     "dubins3d-avoid": ("dubins3d-avoid", Dubins3DGoalTask, "hj_envs/Dubins3DAvoid-v0"),
+    "dubins3d-avoid-wind": ("dubins3d-avoid-wind", Dubins3DGoalTask,
+                            "hj_envs/Dubins3DAvoidWind-v0"),
     "dubins3d-reach": ("dubins3d-reach", _dubins_reach_task, "hj_envs/Dubins3DReach-v0"),
     "multi-vehicle-collision": ("multi-vehicle-collision", MultiVehicleSwapTask,
                                 "hj_envs/MultiVehicleCollision-v0"),
     "rocket-landing": ("rocket-landing", _rocket_task, "hj_envs/RocketLanding-v0"),
+}
+
+
+#: env keyword defaults of a preset's registered id (``gym.make`` arguments override them)
+ENV_DEFAULTS: dict[str, dict] = {
+    # the windy car blows a random wind unless told otherwise (disturbance="none" is the calm car
+    # with the windy car's model; "adversarial" the shipped model's best response)
+    "dubins3d-avoid-wind": {"disturbance": "random"},
 }
 
 

@@ -17,6 +17,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from hj_envs.envs.core import action_to_control, observation_space_for
+from hj_envs.envs.disturbances import RANDOM_PERIOD, SEED_TAG, make_disturbance
 from hj_envs.envs.presets import build_preset
 from hj_envs.envs.tasks import Task
 from hj_envs.integrators import INTEGRATORS
@@ -35,8 +36,10 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
 
     Arguments are those of :class:`~hj_envs.envs.core.ReachabilityEnv`, plus ``num_envs``,
     ``max_episode_steps`` (defaults to the task's) and ``device`` (default CPU).
-    ``infos`` holds arrays ``cost``, ``success``, ``failure``, ``out_of_bounds``, each with its
-    ``_``-prefixed mask, as Gymnasium's vector envs do.
+    ``infos`` holds arrays ``cost``, ``success``, ``failure``, ``out_of_bounds`` (and
+    ``disturbance`` ``[N, k]`` for a system with a disturbance input), each with its
+    ``_``-prefixed mask, as Gymnasium's vector envs do. ``disturbance=`` applies one signal to
+    every row, each row with its own generator (row ``i`` seeded as sub-env ``i``).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -55,6 +58,9 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         max_episode_steps: int | None = None,
         device: str | torch.device = "cpu",
         render_mode: str | None = None,
+        disturbance=None,
+        disturbance_period: float = RANDOM_PERIOD,
+        disturbance_value_function=None,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -85,6 +91,9 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         self._progress = torch.zeros(n, dtype=torch.float64, device=self.device)
         self._steps = np.zeros(n, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
+        self.disturbance = make_disturbance(system, disturbance, period=disturbance_period,
+                                            value_function=disturbance_value_function)
+        self._d_rngs = [np.random.default_rng() for _ in range(n)]
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -105,6 +114,8 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         self._progress[idx] = _col(self.task.progress(self._cols(x), TorchOps), x[:, 0])
         self._steps[rows] = 0
         self._autoreset[rows] = False
+        if self.disturbance is not None:
+            self.disturbance.reset_rows(np.asarray(rows), [self._d_rngs[i] for i in rows])
 
     def reset_rows(self, rows: np.ndarray | list[int]) -> np.ndarray:
         """Reset the sub-envs ``rows`` now (each from its own generator, continuing its stream) and
@@ -130,6 +141,7 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
             if len(seeds) != n:
                 raise ValueError(f"need {n} seeds, got {len(seeds)}")
             self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            self._d_rngs = [np.random.default_rng((int(s), SEED_TAG)) for s in seeds]
         states = None
         if options and "state" in options:
             states = np.asarray(options["state"], dtype=np.float64)
@@ -153,8 +165,22 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         task, ops = self.task, TorchOps
         s = self._cols(self._x)
         uc = list(u.unbind(-1))
+        dc = d_np = None
+        if self.disturbance is not None:
+            elapsed = self._steps * task.dt
+            if task.deadline_steps is None:
+                to_go = np.full(self.num_envs, float(self.system.horizon))
+            else:
+                to_go = np.maximum(task.deadline_steps - self._steps, 0) * task.dt
+            # rows that reset on this step (NEXT_STEP autoreset) draw nothing: their step is
+            # discarded, and their signal must continue as a single env's would after reset()
+            live = np.flatnonzero(~self._autoreset)
+            d_np = np.zeros((self.num_envs, self.system.disturbance_dim))
+            if live.size:
+                d_np[live] = self.disturbance(self.states[live], elapsed[live], to_go[live], live)
+            dc = list(torch.as_tensor(d_np, dtype=torch.float64, device=self.device).unbind(-1))
         for _ in range(self.substeps):
-            s = self._integrate(self.system, s, uc, self._h, ops)
+            s = self._integrate(self.system, s, uc, self._h, ops, dc)
         x = torch.stack([_col(c, self._x[:, 0]) for c in s], -1)
         zero = x[:, 0]
         progress = _col(task.progress(s, ops), zero)
@@ -187,6 +213,9 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
             "success": success.cpu().numpy(), "failure": failure.cpu().numpy(),
             "out_of_bounds": out.cpu().numpy(),
         }
+        if self.system.disturbance_set is not None:
+            info["disturbance"] = (np.zeros((self.num_envs, self.system.disturbance_dim))
+                                   if d_np is None else np.asarray(d_np, dtype=np.float64))
         if resetting.any():
             rows = np.flatnonzero(resetting)
             self._reset_rows(rows)
@@ -195,7 +224,7 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
             reward_np[rows] = 0.0
             cost_np[rows] = 0.0
             for v in info.values():
-                v[rows] = False
+                v[rows] = 0 if v.dtype != bool else False
         self._autoreset = terminated_np | truncated_np
         info["cost"] = cost_np
         mask = np.ones(self.num_envs, dtype=bool)

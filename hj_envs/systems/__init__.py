@@ -6,21 +6,27 @@ from collections.abc import Callable
 from functools import partial
 
 from hj_envs.system import ControlAffineSystem
+from hj_envs.systems.air3d import Air3D
 from hj_envs.systems.dubins3d import Dubins3D
 from hj_envs.systems.multi_vehicle import MultiVehicleCollision
 from hj_envs.systems.rocket import RocketLanding
 from hj_envs.systems.single_integrator import SingleIntegrator, analytic_value_function
 
 __all__ = [
-    "Dubins3D", "MultiVehicleCollision", "RocketLanding", "SYSTEMS",
+    "Air3D", "DUBINS3D_WIND", "Dubins3D", "MultiVehicleCollision", "RocketLanding", "SYSTEMS",
     "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
     "system_from_spec",
 ]
+
+#: the windy car's default wind bound (per axis, m/s against the car's 0.6): a sixth of its speed
+DUBINS3D_WIND = 0.1
 
 #: registry name -> factory taking the system's keyword parameters
 SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
     "dubins3d-avoid": partial(Dubins3D, mode="avoid"),
     "dubins3d-reach": partial(Dubins3D, mode="reach"),
+    "dubins3d-avoid-wind": partial(Dubins3D, mode="avoid", wind=DUBINS3D_WIND),
+    "air3d": Air3D,
     "multi-vehicle-collision": MultiVehicleCollision,
     "rocket-landing": RocketLanding,
     "single-integrator": SingleIntegrator,

@@ -1,0 +1,189 @@
+"""Games and disturbances in the systems and envs: Air3D, the windy car, ``disturbance=``."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hj_envs.envs.core import ReachabilityEnv
+from hj_envs.envs.disturbances import (
+    AdversarialDisturbance,
+    make_disturbance,
+    register_default_adversary,
+)
+from hj_envs.envs.vector import ReachabilityVectorEnv
+from hj_envs.integrators import step_tensor
+from hj_envs.ops import TorchOps
+from hj_envs.systems import Air3D, Dubins3D, make_system
+from hj_envs.value import AnalyticValueFunction
+
+WINDY = {"wind": 0.1}
+
+
+def test_air3d_hamiltonian_is_the_closed_form():
+    s = Air3D()
+    g = torch.Generator().manual_seed(0)
+    x = s.sample_domain(512, generator=g, dtype=torch.float64)
+    p = torch.randn(512, 3, generator=g, dtype=torch.float64)
+    px, py, pp = p.unbind(-1)
+    xx, yy, psi = x.unbind(-1)
+    ve, vp, we, wp = 0.75, 0.75, 3.0, 3.0
+    closed = (px * (-ve + vp * torch.cos(psi)) + py * vp * torch.sin(psi)
+              + we * (px * yy - py * xx - pp).abs() - wp * pp.abs())
+    torch.testing.assert_close(s.hamiltonian(x, p), closed, rtol=1e-6, atol=1e-6)
+    # the optimal inputs attain it
+    u, d = s.optimal_control(x, p), s.optimal_disturbance(x, p)
+    f = torch.stack(s.dynamics_columns(list(x.unbind(-1)), list(u.unbind(-1)), TorchOps,
+                                       list(d.unbind(-1))), -1)
+    torch.testing.assert_close((p * f).sum(-1), closed, rtol=1e-6, atol=1e-6)
+
+
+def test_air3d_rate_bound_holds_on_rk4_steps():
+    """||(x, y)|| changes by at most (v_e + v_p) dt per step, whatever the turn rates."""
+    s = Air3D()
+    g = torch.Generator().manual_seed(1)
+    x = s.sample_domain(4096, generator=g, dtype=torch.float64)
+    dt = 0.05
+    u = (torch.rand(4096, 1, generator=g, dtype=torch.float64) * 2 - 1) * 3.0
+    d = (torch.rand(4096, 1, generator=g, dtype=torch.float64) * 2 - 1) * 3.0
+    y = step_tensor(s, x, u, dt, "rk4", d)
+    change = (torch.hypot(y[:, 0], y[:, 1]) - torch.hypot(x[:, 0], x[:, 1])).abs()
+    assert float(change.max()) <= s.target_rate_bound * dt
+    assert float(change.max()) > 0.9 * 1.5 * dt  # the bound is nearly attained: not vacuous
+
+
+def test_air3d_without_a_turning_pursuer_has_no_disturbance():
+    assert Air3D(pursuer_omega=0.0).disturbance_set is None
+    with pytest.raises(ValueError, match="avoid"):
+        Air3D(mode="reach")
+
+
+def test_windless_car_keeps_its_spec_and_a_windy_one_records_the_wind():
+    plain = Dubins3D().spec()
+    assert "wind" not in plain["params"] and Dubins3D(wind=0.0).spec() == plain
+    windy = make_system("dubins3d-avoid-wind")
+    assert windy.spec()["params"]["wind"] == 0.1 and windy.disturbance_dim == 2
+    with pytest.raises(ValueError, match="wind"):
+        Dubins3D(wind=-0.1)
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_windy_car_bounds_hold_under_random_wind(method):
+    """lower <= min_k l(x_k) <= upper for random controls and random wind, by brute force."""
+    s = Dubins3D(wind=0.15)
+    g = torch.Generator().manual_seed(2)
+    b, k, dt = 2048, 40, 0.025
+    x0 = s.sample_domain(b, generator=g, dtype=torch.float64)
+    lower, upper = s.target_bounds(x0, k * dt, dt)
+    x, true_min = x0, s.target(x0)
+    for _ in range(k):
+        u = (torch.rand(b, 1, generator=g, dtype=torch.float64) * 2 - 1) * s.omega_max
+        sign = torch.randint(0, 2, (b, 2), generator=g).double() * 2 - 1  # bang-bang wind
+        x = step_tensor(s, x, u, dt, method, sign * s.wind)
+        true_min = torch.minimum(true_min, s.target(x))
+    assert bool((lower <= true_min + 1e-9).all())
+    assert bool((true_min <= upper + 1e-9).all())
+    # and the widened bounds are still informative: most rows decided one way or the other
+    plain_lo, _ = Dubins3D().target_bounds(x0, k * dt, dt)
+    torch.testing.assert_close(lower, plain_lo - math.sqrt(2) * 0.15 * k * dt)
+
+
+def _windy(**kw):
+    return ReachabilityEnv("dubins3d-avoid", system_params=WINDY, **kw)
+
+
+def test_random_wind_is_seeded_piecewise_constant_and_inside_the_box():
+    runs = []
+    for _ in range(2):
+        env = _windy(disturbance="random", disturbance_period=0.25)  # 5 steps of 0.05 s
+        env.reset(seed=7)
+        runs.append(np.array([env.step(np.zeros(1))[-1]["disturbance"] for _ in range(20)]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    d = runs[0]
+    assert np.all(np.abs(d) <= 0.1)
+    for block in range(4):
+        assert np.all(d[5 * block:5 * block + 5] == d[5 * block])  # held for the period
+    assert len({tuple(r) for r in d}) == 4  # redrawn every period
+
+
+def test_initial_states_do_not_depend_on_the_disturbance():
+    a, b = _windy(disturbance="random"), _windy()
+    for seed in (0, 1, 2):
+        np.testing.assert_array_equal(a.reset(seed=seed)[0], b.reset(seed=seed)[0])
+    assert np.all(b.step(np.zeros(1))[-1]["disturbance"] == 0.0)
+
+
+def test_a_callable_disturbance_is_applied_and_checked():
+    env = _windy(disturbance=lambda x, t: np.array([0.1, -0.05]))
+    env.reset(seed=0)
+    x0 = env.state
+    env.step(np.zeros(1))
+    s = env.unwrapped.system
+    want = step_tensor(s, torch.tensor(x0[None]), torch.zeros(1, 1, dtype=torch.float64), 0.05,
+                       "rk4", torch.tensor([[0.1, -0.05]], dtype=torch.float64))[0].numpy()
+    np.testing.assert_allclose(env.state, want, rtol=0, atol=1e-12)
+    bad = _windy(disturbance=lambda x, t: np.array([0.2, 0.0]))
+    bad.reset(seed=0)
+    with pytest.raises(ValueError, match="outside the disturbance box"):
+        bad.step(np.zeros(1))
+
+
+def test_adversarial_wind_is_the_best_response_of_the_value():
+    """With V = l (distance to the disk minus R), the wind that minimises dV/dt blows straight at
+    the obstacle: d = -w sign(p)."""
+    s = make_system("dubins3d-avoid-wind")
+    vf = AnalyticValueFunction(s, lambda x, tau: s.target(x), name="target")
+    env = ReachabilityEnv("dubins3d-avoid", system_params=WINDY, disturbance="adversarial",
+                          disturbance_value_function=vf)
+    env.reset(seed=4)
+    x0 = env.state
+    d = env.step(np.zeros(1))[-1]["disturbance"]
+    np.testing.assert_allclose(d, -0.1 * np.sign(x0[:2]))
+
+
+def test_the_default_adversary_comes_from_the_registry():
+    s = make_system("air3d")
+    with pytest.raises(ValueError, match="needs a value function"):
+        make_disturbance(make_system("air3d", radius=0.3), "adversarial")
+    calls = []
+
+    class Zero:
+        system = s
+
+        def value_and_gradient(self, x, tau):
+            calls.append(x.shape)
+            return torch.zeros(x.shape[0]), torch.ones_like(x)
+
+    register_default_adversary(s, Zero)
+    sig = make_disturbance(s, "adversarial")
+    assert isinstance(sig, AdversarialDisturbance)
+    d = sig(np.zeros((3, 3)), np.zeros(3), np.ones(3))
+    np.testing.assert_array_equal(d, -3.0 * np.ones((3, 1)))  # p_psi = 1 > 0: d minimises
+    assert calls == [(3, 3)]
+
+
+def test_systems_without_a_disturbance_refuse_one():
+    with pytest.raises(ValueError, match="no disturbance input"):
+        ReachabilityEnv("dubins3d-avoid", disturbance="random")
+    with pytest.raises(ValueError, match="disturbance must be one of"):
+        _windy(disturbance="gusty")
+
+
+def test_vector_rows_match_single_envs_with_random_wind():
+    n = 4
+    vec = ReachabilityVectorEnv(n, "dubins3d-avoid", system_params=WINDY, disturbance="random",
+                                disturbance_period=0.15)
+    vec.reset(seed=10)
+    singles = [_windy(disturbance="random", disturbance_period=0.15) for _ in range(n)]
+    for i, e in enumerate(singles):
+        e.reset(seed=10 + i)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+        obs, _, term, _, info = vec.step(a)
+        assert not term.any()
+        for i, e in enumerate(singles):
+            o, *_, inf = e.step(a[i])
+            np.testing.assert_array_equal(inf["disturbance"], info["disturbance"][i])
+            np.testing.assert_allclose(o, obs[i], rtol=0, atol=1e-6)
