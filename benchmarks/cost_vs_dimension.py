@@ -17,7 +17,9 @@ System family: the n-D single integrator ``x' = u``, ``||u|| <= 1``, reach the b
     python benchmarks/cost_vs_dimension.py --full          # N=51 (4-D: 51^4), paper-like eps/beta
     python benchmarks/cost_vs_dimension.py --grid 41 --dims 1 2 3 4 --neural-dims 2 4 6 9
 
-Writes a PNG (``--out``) and a JSON beside it, and prints a table.
+Writes a PNG (``--out``, default ``bench-results/cost_vs_dimension.png``) and a JSON beside it,
+and prints a table; existing files are refused unless ``--force``. The committed record was made
+with ``python benchmarks/cost_vs_dimension.py --out docs/figures/cost_vs_dimension.png``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _output import add_force_argument, add_out_argument, check_new
 
 
 def _rss_mib() -> float:
@@ -142,9 +146,11 @@ def main(argv: list[str] | None = None) -> int:
                          "beta=1e-16 (the paper's), dt=0.0025")
     ap.add_argument("--replot", metavar="JSON",
                     help="only redraw the PNG and table from a JSON this script wrote")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "figures"
-                                          / "cost_vs_dimension.png"))
+    add_out_argument(ap, "cost_vs_dimension.png", what="PNG (and its JSON beside it)")
+    add_force_argument(ap)
     args = ap.parse_args(argv)
+    check_new(args.out, None if args.replot else Path(args.out).with_suffix(".json"),
+              force=args.force)
     if args.full:
         args.grid, args.steps, args.points = 51, 3000, 4000
         args.epsilon, args.beta, args.dt = 1e-3, 1e-16, 0.0025

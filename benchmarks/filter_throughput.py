@@ -1,7 +1,11 @@
 """Filtered state-steps per second against the value network alone.
 
     python benchmarks/filter_throughput.py [--envs 1 64 1024 4096] [--steps 10] [--repeats 3]
-        [--threads 1] [--modes switch smooth] [--out benchmarks/results/filter_throughput.json]
+        [--threads 1] [--modes switch smooth] [--out PATH] [--force]
+
+Writes ``--out`` (default ``bench-results/filter_throughput.json``; an existing file is refused
+unless ``--force``). The committed record: ``python benchmarks/filter_throughput.py --out
+benchmarks/results/filter_throughput.json``.
 
 For each model (the shipped ``dubins3d-avoid`` and ``multi-vehicle-collision`` with their
 certificates, and an untrained 3 x 512 SIREN, ``training.random_value_function(dubins3d avoid,
@@ -37,6 +41,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _output import add_force_argument, add_out_argument, check_new  # noqa: E402
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from hj_envs.systems import make_system  # noqa: E402
@@ -148,8 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", default=["switch", "smooth"],
                    choices=["switch", "smooth", "barrier"])
     p.add_argument("--models", nargs="+", default=list(ENV_IDS), choices=list(ENV_IDS))
-    p.add_argument("--out", default=str(ROOT / "benchmarks/results/filter_throughput.json"))
+    add_out_argument(p, "filter_throughput.json")
+    add_force_argument(p)
     args = p.parse_args(argv)
+    check_new(args.out, force=args.force)
     if min(args.envs) < 1 or args.steps < 1 or args.repeats < 1 or args.single_steps < 1:
         p.error("--envs, --steps, --single-steps and --repeats must be >= 1")
     torch.set_num_threads(args.threads)

@@ -1,6 +1,6 @@
 """A reach agent behind the filter, from starts inside the certified reach set.
 
-    python benchmarks/reach_filter_demo.py [--episodes 1000] [--seed 0]
+    python benchmarks/reach_filter_demo.py [--episodes 1000] [--seed 0] [--out PATH] [--force]
 
 The task's own starts (``Dubins3DReach-v0``: uniform on most of the domain) mostly lie outside any
 reach set, so no filter can make them reach the goal in time. Here every episode starts at a state
@@ -8,7 +8,9 @@ drawn uniformly from the certified reach set ``{V(x, T) < delta}`` of the shippe
 model (:func:`safety_filter.integrations.starts.sample_certified_starts`), and a random agent (uniform actions
 in ``[-1, 1]``) drives without and with :class:`~safety_filter.SafetyFilterWrapper`. The figure
 is how often the deadline is met, with a one-sided 95% Clopper-Pearson bound on the miss rate.
-Writes ``benchmarks/results/reach_filter_demo.json``.
+Writes ``--out`` (default ``bench-results/reach_filter_demo.json``; an existing file is refused
+unless ``--force``). The committed record: ``python benchmarks/reach_filter_demo.py --out
+benchmarks/results/reach_filter_demo.json``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from _output import add_force_argument, add_out_argument, check_new
 
 import hj_envs  # noqa: F401 - registers the env ids
 from safety_filter import SafetyFilterWrapper
@@ -55,8 +58,10 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--margin", type=float, default=0.02)
-    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/reach_filter_demo.json"))
+    add_out_argument(ap, "reach_filter_demo.json")
+    add_force_argument(ap)
     args = ap.parse_args()
+    check_new(args.out, force=args.force)
     torch.set_num_threads(1)
     vf, cert = load_verified("dubins3d-reach")
     starts = sample_certified_starts(vf, cert, args.episodes, args.seed)
@@ -77,6 +82,7 @@ def main() -> None:
               f"{r['intervention_rate']:.1%}, {r['seconds']:.1f} s")
     print(f"the task's own starts in the certified reach set: "
           f"{out['task_starts_in_certified_set']:.1%}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     print(f"written to {args.out}")
 

@@ -10,10 +10,12 @@ paper's setting (``epsilon = 1e-3, beta = 1e-16``) and keeps the larger certifie
 ``multi-vehicle-collision`` and ``rocket-landing``, and the paper's published poor Dubins3D avoid
 network (``poor``, from ``../shared/reference/``). Run directories live in ``--runs`` (default
 ``runs/bench-refine/<system>``) and are resumed, so the benchmark can be run in pieces
-(``--max-rounds``). Results: ``benchmarks/results/refine.json`` (merged per system) and
-``docs/figures/refine-certified-vs-wall.png``; with ``--figures`` also
-``docs/figures/refine-<system>-rounds.png`` (learned and certified sets, Dubins3D with the true
-boundary, for round 0, the best and the last round).
+(``--max-rounds``). Results: ``--out`` (default ``bench-results/refine.json``; one entry per
+system, merged into an existing file) and ``FIGURE_DIR/refine-certified-vs-wall.png``
+(``--figure-dir``, default ``bench-results``); with ``--figures`` also
+``FIGURE_DIR/refine-<system>-rounds.png`` (learned and certified sets, Dubins3D with the true
+boundary, for round 0, the best and the last round). The committed records: ``--out
+benchmarks/results/refine.json --figure-dir docs/figures``.
 
     python benchmarks/refine.py --systems rocket-landing --max-rounds 4     # a piece
     python benchmarks/refine.py --systems rocket-landing                     # finish it
@@ -34,14 +36,16 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _output import add_out_argument, default_out, say_updating  # noqa: E402
+
 from hj_envs.cpu import set_threads  # noqa: E402
 from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 from safety_filter.verification.round_evaluation import certify_final, scenario_evaluator  # noqa: E402
 from training.retraining import RefineConfig, refine  # noqa: E402
 
 REFERENCE = (ROOT / ".." / "shared" / "reference" / "deepreach-verification").resolve()
-RESULTS = ROOT / "benchmarks" / "results" / "refine.json"
-FIGURE = ROOT / "docs" / "figures" / "refine-certified-vs-wall.png"
+#: the name of the certified-volume-against-wall-time figure in ``--figure-dir``
+FIGURE_NAME = "refine-certified-vs-wall.png"
 
 #: per system: the refinement config and the evaluator's probes
 SETTINGS = {
@@ -185,7 +189,8 @@ def run_system(name: str, runs: Path, validate: int, max_rounds: int | None, thr
     return record
 
 
-def plot(results: dict) -> None:
+def plot(results: dict, figure_dir: Path) -> None:
+    """Certified and learned volume per round against wall time, every system."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -203,9 +208,9 @@ def plot(results: dict) -> None:
     ax.set_title("Verification-guided refinement: certified volume per round")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    FIGURE.parent.mkdir(parents=True, exist_ok=True)
+    figure_dir.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(FIGURE, dpi=120)
+    fig.savefig(figure_dir / FIGURE_NAME, dpi=120)
 
 
 def _round_figure(name: str, vf, delta: float, title: str):
@@ -227,7 +232,7 @@ def _round_figure(name: str, vf, delta: float, title: str):
                                          title=title)
 
 
-def round_figures(results: dict, runs: Path) -> None:
+def round_figures(results: dict, runs: Path, figure_dir: Path) -> None:
     """Per system: slices of the learned and certified sets (Dubins3D: and the true boundary)
     for round 0, the best round and the last round, stacked in one PNG."""
     import matplotlib
@@ -251,7 +256,7 @@ def round_figures(results: dict, runs: Path) -> None:
             fig = _round_figure(name, vf, h["delta"] if h["certified_volume"] > 0 else None,
                                 f"{name}, round {r} ({label}learned {h['learned_volume']:.3f}, "
                                 f"certified {h['certified_volume']:.3f} of the domain)")
-            tmp = FIGURE.parent / f".refine-{name.replace(':', '-')}-{r}.png"
+            tmp = figure_dir / f".refine-{name.replace(':', '-')}-{r}.png"
             fig.savefig(tmp, dpi=90)
             plt.close(fig)
             images.append(mpimg.imread(tmp))
@@ -268,7 +273,7 @@ def round_figures(results: dict, runs: Path) -> None:
             ax.imshow(im)
             ax.axis("off")
             y -= frac
-        fig.savefig(FIGURE.parent / f"refine-{name.replace(':', '-')}-rounds.png", dpi=90)
+        fig.savefig(figure_dir / f"refine-{name.replace(':', '-')}-rounds.png", dpi=90)
         plt.close(fig)
 
 
@@ -288,19 +293,25 @@ def main() -> None:
     ap.add_argument("--plot-only", action="store_true")
     ap.add_argument("--figures", action="store_true",
                     help="also draw the sets of round 0, the best and the last round per system")
+    add_out_argument(ap, "refine.json", merges=True)
+    ap.add_argument("--figure-dir", type=Path, default=Path(default_out("")),
+                    help="where the PNGs go (default bench-results; docs/figures for the "
+                         "committed ones)")
     args = ap.parse_args()
     set_threads(args.threads)
-    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
+    out = Path(args.out)
+    say_updating(out)
+    results = json.loads(out.read_text()) if out.exists() else {"systems": {}}
     if not args.plot_only:
         for name in args.systems:
             rec = run_system(name, args.runs, args.validate, args.max_rounds, args.threads,
                              args.rounds, args.validate_final)
             # re-read: another process may have written other systems meanwhile
-            results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"systems": {}}
+            results = json.loads(out.read_text()) if out.exists() else {"systems": {}}
             results["systems"][name] = rec
             results["machine"] = {"cpu": platform.machine(), "torch": torch.__version__,
                                   "threads": args.threads}
-            write_json_atomic(RESULTS, results)
+            write_json_atomic(out, results)
             best = rec["rounds"][rec["best_round"]] if rec["best_round"] >= 0 else None
             print(f"{name}: {len(rec['rounds'])} evaluations, best round {rec['best_round']} "
                   f"certified {rec['best_certified_volume']:.4f} "
@@ -308,9 +319,9 @@ def main() -> None:
                   if best else f"{name}: no round certified")
             if "paper_setting" in rec:
                 print(f"  paper setting: {rec['paper_setting']}")
-    plot(results)
+    plot(results, args.figure_dir)
     if args.figures:
-        round_figures(results, args.runs)
+        round_figures(results, args.runs, args.figure_dir)
 
 
 if __name__ == "__main__":

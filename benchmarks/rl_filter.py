@@ -3,8 +3,12 @@
     python benchmarks/rl_filter.py [--algos ppo sac] [--envs dubins3d-avoid multi-vehicle-collision]
         [--seeds 0 1 2] [--ppo-timesteps 250000] [--sac-timesteps 100000] [--sac-train-freq 1]
         [--sac-gradient-steps 1] [--n-envs 16] [--margin 0.02] [--eval-episodes 256]
-        [--threads 1] [--resume] [--out benchmarks/results/rl_filter.json]
-        [--figures docs/figures]
+        [--threads 1] [--resume] [--out PATH] [--figures DIR] [--force]
+
+Writes ``--out`` (default ``bench-results/rl_filter.json``; an existing file is refused unless
+``--resume`` continues it or ``--force`` replaces it) and PNGs in ``--figures`` (default
+``bench-results``). The committed record: ``python benchmarks/rl_filter.py --out
+benchmarks/results/rl_filter.json --figures docs/figures``.
 
 ``--envs`` names shipped verified models (:func:`safety_filter.trust.shipped.load_verified`) whose
 preset is also an env: ``dubins3d-avoid`` (``hj_envs/Dubins3DAvoid-v0``, 3-D) and
@@ -55,6 +59,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _output import add_force_argument, add_out_argument, check_new, default_out  # noqa: E402
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from hj_envs.envs.presets import ENV_PRESETS  # noqa: E402
@@ -274,9 +280,13 @@ def main() -> None:
     p.add_argument("--curve-points", type=int, default=50, help="learning-curve points per run")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--resume", action="store_true", help="skip the runs already in --out")
-    p.add_argument("--out", default=str(ROOT / "benchmarks/results/rl_filter.json"))
-    p.add_argument("--figures", default=str(ROOT / "docs/figures"), help="PNG directory")
+    add_out_argument(p, "rl_filter.json")
+    p.add_argument("--figures", default=default_out(""),
+                   help="PNG directory (default bench-results)")
+    add_force_argument(p)
     args = p.parse_args()
+    if not args.resume:
+        check_new(args.out, force=args.force)
     torch.set_num_threads(args.threads)
     runs: list[dict] = []
     if args.resume and Path(args.out).is_file():

@@ -9,7 +9,9 @@ pilot-method verification at ``epsilon = 1e-3, beta = 1e-16`` (seed 0) with ``ro
 with ``robust_k = k``, the learned and certified domain fractions on 400,000 states
 (:func:`hj_envs.metrics.set_volumes`, seed 3, as ``scripts/ship_model.py``), and a validation of
 the robust certificate on ``--validate`` fresh states of its set (its failure rate must stay
-below epsilon). Results merge per label into ``benchmarks/results/robust_certificates.json``.
+below epsilon). Results merge per label into ``--json`` (default
+``bench-results/robust_certificates.json``; an existing file is updated, and the script says so).
+The committed record: ``--json benchmarks/results/robust_certificates.json``.
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _output import add_out_argument, say_updating  # noqa: E402
+
 from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 
 REFERENCE = (ROOT / ".." / "shared" / "reference" / "deepreach-verification").resolve()
-RESULTS = ROOT / "benchmarks" / "results" / "robust_certificates.json"
 
 
 def load(source: str):
@@ -79,12 +82,13 @@ def main(argv=None) -> int:
     p.add_argument("--k", type=int, default=100, help="failures the robust certificate keeps")
     p.add_argument("--validate", type=int, default=1_000_000)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--json", default=str(RESULTS))
+    add_out_argument(p, "robust_certificates.json", flag="--json", merges=True)
     args = p.parse_args(argv)
     if args.k < 1:
         raise SystemExit("--k must be >= 1")
     torch.set_num_threads(args.threads)
     path = Path(args.json)
+    say_updating(path)
     results = json.loads(path.read_text()) if path.exists() else {"models": {}}
     results.update(threads=args.threads, platform=platform.platform(), torch=torch.__version__,
                    epsilon=1e-3, beta=1e-16, method="pilot", seed=0)

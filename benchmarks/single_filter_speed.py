@@ -1,14 +1,16 @@
 """Single-env filtered steps per second: ``SafetyFilterWrapper`` on Dubins3D avoid.
 
     python benchmarks/single_filter_speed.py [--steps 2000] [--repeats 3] [--model dubins3d-avoid]
-        [--wrapper-file PATH] [--core-path] [--label NAME] [--out benchmarks/results/single_filter_speed.json]
+        [--wrapper-file PATH] [--core-path] [--label NAME] [--out PATH]
 
 The demo's pursuit agent (the filter acts on part of the steps) runs ``--steps`` steps behind the
 filter at margin 0.02 (episodes reset as they end, seed 0), on one torch thread; the best of
 ``--repeats`` runs is reported, with the bare env's rate for scale. ``--wrapper-file`` times the
 ``SafetyFilterWrapper`` class of another file (e.g. an earlier version from ``git show``);
 ``--core-path`` times the shell with every step through the batched core (``float_path=False``).
-The results file keeps one entry per ``--label``.
+The results file (``--out``, default ``bench-results/single_filter_speed.json``) keeps one entry
+per ``--label``: an existing file is updated, and the script says so. The committed record:
+``--out benchmarks/results/single_filter_speed.json``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _output import add_out_argument, say_updating  # noqa: E402
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from safety_filter.evaluation.demo import pursuit_policy  # noqa: E402
@@ -58,7 +62,7 @@ def main() -> None:
     p.add_argument("--core-path", action="store_true",
                    help="SafetyFilterWrapper(float_path=False): every step through the core")
     p.add_argument("--label", default="current", help="name of this entry in the results")
-    p.add_argument("--out", default=str(ROOT / "benchmarks/results/single_filter_speed.json"))
+    add_out_argument(p, "single_filter_speed.json", merges=True)
     args = p.parse_args()
     torch.set_num_threads(1)
     if args.wrapper_file:
@@ -86,6 +90,7 @@ def main() -> None:
              "machine": {"cpu": platform.processor() or platform.machine(),
                          "torch": torch.__version__, "threads": 1}}
     out = Path(args.out)
+    say_updating(out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     results[args.label] = entry
     write_json_atomic(out, results)

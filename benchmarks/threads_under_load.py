@@ -2,12 +2,14 @@
 and ``--threads 2`` (torch's own default on a 2-core machine, the old default), on an idle machine
 and beside one competing busy process.
 
-    python benchmarks/threads_under_load.py [--repeats 3] [--out benchmarks/results/threads_under_load.json]
+    python benchmarks/threads_under_load.py [--repeats 3] [--out PATH] [--force]
 
 Each command runs as a fresh ``hjr`` process; the figure is its wall time (median of
 ``--repeats``), with the idle cores seen just before it (:func:`hj_envs.cpu.idle_cores`). The
 competing process is a pure-Python busy loop (one core). Acceptance (issue 11): beside the busy
-process the default is within 1.5x of the best setting.
+process the default is within 1.5x of the best setting. Writes ``--out`` (default
+``bench-results/threads_under_load.json``; an existing file is refused unless ``--force``). The
+committed record: ``--out benchmarks/results/threads_under_load.json``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _output import add_force_argument, add_out_argument, check_new
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,8 +54,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--conditions", nargs="+", default=["idle", "busy"], choices=["idle", "busy"])
-    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/threads_under_load.json"))
+    add_out_argument(ap, "threads_under_load.json")
+    add_force_argument(ap)
     args = ap.parse_args()
+    check_new(args.out, force=args.force)
     rows = []
     for condition in args.conditions:
         hog = None

@@ -11,7 +11,12 @@ plotted against the run's training wall time, saved as a PNG.
     python benchmarks/train_throughput.py                       # part 1, small defaults
     python benchmarks/train_throughput.py --points 65000 --repeats 3
     python benchmarks/train_throughput.py --skip-throughput --run runs/dubins3d-avoid-exact \
-        --png benchmarks/results/iou_vs_time.png
+        --png benchmarks/results/train_iou_vs_time.png --json benchmarks/results/train_iou_vs_time.json
+
+The PNG (``--png``) and the JSON (``--json``) go to ``bench-results/`` by default; an existing
+file is refused unless ``--force``. The committed records in ``benchmarks/results/`` were written
+by naming them (the last command above; ``--json benchmarks/results/train_throughput_65k.json``
+with ``--points 65000`` for part 1).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import time
 from pathlib import Path
 
 import torch
+from _output import add_force_argument, check_new, default_out
 
 import hj_envs
 from training import load_value_function, preset, train
@@ -138,10 +144,14 @@ def main() -> int:
     p.add_argument("--train", action="store_true", help="train a Dubins3D cpu-preset run here")
     p.add_argument("--grid", type=int, default=101)
     p.add_argument("--samples", type=int, default=100_000)
-    p.add_argument("--png", default="benchmarks/results/train_iou_vs_time.png")
+    p.add_argument("--png", default=default_out("train_iou_vs_time.png"),
+                   help="IoU-against-time PNG (default bench-results/train_iou_vs_time.png)")
     p.add_argument("--json", default=None, help="write all figures to this JSON file")
     p.add_argument("--replot", default=None, help="redraw the PNG from a JSON written by --json")
+    add_force_argument(p)
     args = p.parse_args()
+    check_new(args.png if (args.replot or args.run or args.train) else None, args.json,
+              force=args.force)
     out: dict = {}
     if args.replot:
         plot(json.loads(Path(args.replot).read_text())["iou_curves"], Path(args.png))

@@ -2,7 +2,11 @@
 
     python benchmarks/vector_filter_demo.py [--episodes 4096] [--seed 0] [--threads 1]
         [--gammas 1 2.5 10 20 40 100] [--holds 0 1 2]
-        [--out benchmarks/results/vector_filter_demo.json]
+        [--out PATH] [--force]
+
+Writes ``--out`` (default ``bench-results/vector_filter_demo.json``; an existing file is refused
+unless ``--force``). The committed record: ``python benchmarks/vector_filter_demo.py --out
+benchmarks/results/vector_filter_demo.json``.
 
 For each shipped avoid model (``dubins3d-avoid``, ``multi-vehicle-collision``) it builds the
 native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, row ``i`` reset
@@ -50,6 +54,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _output import add_force_argument, add_out_argument, check_new  # noqa: E402
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from safety_filter import VectorSafetyFilterWrapper, clopper_pearson_upper  # noqa: E402
@@ -167,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="extra barrier-mode rates (1/s) at the default margin")
     p.add_argument("--holds", type=int, nargs="*", default=[0, 1, 2],
                    help="extra smooth-mode holds at margin 0.02")
-    p.add_argument("--out", default=str(ROOT / "benchmarks/results/vector_filter_demo.json"))
+    add_out_argument(p, "vector_filter_demo.json")
+    add_force_argument(p)
     args = p.parse_args(argv)
+    check_new(args.out, force=args.force)
     torch.set_num_threads(args.threads)
     results = {"episodes": args.episodes, "seed": args.seed, "torch_threads": args.threads,
                "device": "cpu", "platform": platform.platform(), "torch": torch.__version__,

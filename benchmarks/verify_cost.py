@@ -13,6 +13,10 @@ over the seeds per model and method and the ratio of the methods' medians.
 
     python benchmarks/verify_cost.py                      # seed 0, all six: ~12 min on one core
     python benchmarks/verify_cost.py --seeds 0 1 2 --models dubins3d-avoid expert
+
+Writes ``--json`` (default ``bench-results/verify_cost.json``; an existing file is refused unless
+``--force``). The committed records: ``--json benchmarks/results/verify_cost.json`` (and
+``verify_cost_seeds_*.json`` with the seeds and methods their names say).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import time
 from pathlib import Path
 
 import torch
+from _output import add_force_argument, add_out_argument, check_new
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / \
     "deepreach-verification"
@@ -105,8 +110,10 @@ def main(argv=None) -> int:
     p.add_argument("--epsilon", type=float, default=1e-3)
     p.add_argument("--beta", type=float, default=1e-16)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--json", default=str(Path(__file__).parent / "results" / "verify_cost.json"))
+    add_out_argument(p, "verify_cost.json", flag="--json")
+    add_force_argument(p)
     args = p.parse_args(argv)
+    check_new(args.json, force=args.force)
     torch.set_num_threads(args.threads)
     res = run(args.models, args.seeds, args.methods, args.epsilon, args.beta, args.json)
     print("\nmedians over seeds", args.seeds)

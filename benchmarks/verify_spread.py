@@ -1,6 +1,6 @@
 """Is the pilot method's delta-hat distributed like the paper method's? Seeds 0-9 of both.
 
-    python benchmarks/verify_spread.py [--out benchmarks/results/verify_spread.json]
+    python benchmarks/verify_spread.py [--out PATH] [--force]
 
 Reads the recorded runs of :func:`safety_filter.verification.verify` at the paper's setting (eps 1e-3,
 beta 1e-16) on the published expert and poor Dubins3D avoid networks:
@@ -18,7 +18,9 @@ one distribution (exchangeability: of ten i.i.d. values, any five are the refere
 chance; a single fresh value falls outside the range of five with probability 2/6), for the pilot
 method's seeds 0-4 and 5-9 and, as the yardstick, the paper method's own seeds 5-9. It also gives
 the exact two-sided Wilcoxon rank-sum p-value of pilot (seeds 0-9) against paper (seeds 0-9), the
-medians, and the ranges and interquartile ranges of both.
+medians, and the ranges and interquartile ranges of both. Writes ``--out`` (default
+``bench-results/verify_spread.json``; an existing file is refused unless ``--force``). The
+committed record: ``python benchmarks/verify_spread.py --out benchmarks/results/verify_spread.json``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ import json
 import statistics
 from math import comb
 from pathlib import Path
+
+from _output import add_force_argument, add_out_argument, check_new
 
 RESULTS = Path(__file__).resolve().parent / "results"
 NETWORKS = {"expert": "dubins3d-avoid-expert", "poor": "dubins3d-avoid-poor"}
@@ -129,8 +133,10 @@ def summarise(runs: dict) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default=str(RESULTS / "verify_spread.json"))
+    add_out_argument(p, "verify_spread.json")
+    add_force_argument(p)
     args = p.parse_args(argv)
+    check_new(args.out, force=args.force)
     summary = summarise(load_runs())
     for net, rec in summary.items():
         lo, hi = rec["paper_seeds_0_4_range"]
@@ -143,6 +149,7 @@ def main(argv=None) -> int:
             print(f"  pilot vs paper ({c['seeds'][0]} vs {c['seeds'][1]} seeds): rank-sum p = "
                   f"{c['rank_sum_p_two_sided']:.3f}, medians {c['median'][0]:.6g} / "
                   f"{c['median'][1]:.6g}, ranges {c['range'][0]:.3g} / {c['range'][1]:.3g}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"networks": summary}, indent=1) + "\n")
     return 0
 

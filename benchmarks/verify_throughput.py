@@ -31,6 +31,9 @@ from being dominated by per-step overhead, as they are not in a real verificatio
 in 65,536-state chunks); with ``--states 1024`` it fell to 38 % of the matmul rate for Dubins3D,
 whose trajectories are decided fastest, and 52 % for the 9-D system (one run, one thread).
     python benchmarks/verify_throughput.py --states 4096 --threads 2 --clock wall --json out.json
+
+``--json`` writes the figures (an existing file is refused unless ``--force``); the committed
+record: ``python benchmarks/verify_throughput.py --json benchmarks/results/verify_throughput.json``.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ import platform
 import time
 
 import torch
+from _output import add_force_argument, check_new
 
 
 def _timed(fn, repeats: int):
@@ -174,7 +178,9 @@ def main(argv=None) -> int:
     ap.add_argument("--full", action="store_true",
                     help="also run one real paper-setting verification (minutes to hours)")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    add_force_argument(ap)
     args = ap.parse_args(argv)
+    check_new(args.json, force=args.force)
     torch.set_num_threads(args.threads)
     report = {"threads": args.threads, "torch": torch.__version__,
               "machine": platform.processor() or platform.machine(),

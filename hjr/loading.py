@@ -17,12 +17,15 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from hj_envs.system import ControlAffineSystem
 from hjr.errors import CLIError
 
-__all__ = ["add_system_arguments", "load_model", "parse_params", "resolve_system",
-           "shipped_certificate"]
+if TYPE_CHECKING:  # imported where used: `hjr --help` must not import torch
+    from hj_envs.system import ControlAffineSystem
+
+__all__ = ["add_system_arguments", "describe_shipped", "load_model", "parse_params",
+           "resolve_system", "shipped_certificate", "shipped_models"]
 
 
 def parse_params(items: list[str] | None) -> dict:
@@ -40,6 +43,8 @@ def parse_params(items: list[str] | None) -> dict:
 
 
 def _import_class(spec: str) -> type:
+    from hj_envs.system import ControlAffineSystem
+
     module_name, _, cls_name = spec.partition(":")
     if not module_name or not cls_name:
         raise CLIError(f"--system expects module:Class, got {spec!r}")
@@ -96,17 +101,34 @@ def system_from_args(args) -> ControlAffineSystem | None:
     return resolve_system(args.system, parse_params(args.param))
 
 
-def _shipped_names() -> list[str]:
+def shipped_models() -> dict[str, bool]:
+    """Every shipped model name (``training/pretrained``) -> whether its certificate ships too
+    (a *verified* model, which ``hjr demo``, ``hjr rl`` and ``hjr audit NAME`` use as it is; the
+    others have weights only, ``hjr verify NAME`` certifies them). The one list that ``hjr list``,
+    ``hjr verify`` and ``hjr rl`` show."""
+    from safety_filter.trust.shipped import verified_names
     from training.pretrained import pretrained_names
 
-    return pretrained_names()
+    verified = set(verified_names())
+    return {name: name in verified for name in pretrained_names()}
+
+
+def describe_shipped(models: dict[str, bool] | None = None) -> str:
+    """``"a, b (verified); c (weights only, no certificate)"`` for :func:`shipped_models`."""
+    models = shipped_models() if models is None else models
+    verified = [n for n, v in models.items() if v]
+    other = [n for n, v in models.items() if not v]
+    parts = [f"{', '.join(verified)} (verified)"] if verified else []
+    if other:
+        parts.append(f"{', '.join(other)} (weights only, no certificate)")
+    return "; ".join(parts) or "none"
 
 
 def shipped_certificate(model: str) -> Path | None:
     """The shipped certificate of a shipped model name, or None."""
     from safety_filter.trust.shipped import certificate_path
 
-    if Path(model).exists() or model not in _shipped_names():
+    if Path(model).exists() or model not in shipped_models():
         return None
     path = certificate_path(model)
     return path if path.is_file() else None
@@ -120,8 +142,7 @@ def load_model(model: str, device: str = "cpu", system: ControlAffineSystem | No
     """
     p = Path(model)
     if not p.exists():
-        names = _shipped_names()
-        if model in names:
+        if model in shipped_models():
             from training.pretrained import load_pretrained
 
             vf = load_pretrained(model, device=device)
@@ -130,15 +151,42 @@ def load_model(model: str, device: str = "cpu", system: ControlAffineSystem | No
                                f"{system.spec()}")
             return vf
         raise CLIError(f"no such model file or run directory: {model} (nor is it a shipped "
-                       f"model name: {', '.join(names)})")
+                       f"model name: {describe_shipped()})")
     if p.suffix == ".npz" or (p.suffix == ".json" and p.with_suffix(".npz").exists()):
         from hj_envs.ground_truth import load_ground_truth
 
+        if system is None:
+            _require_registered_system(p.with_suffix(".json"), model)
         return load_ground_truth(p, system=system)
     if p.suffix == ".pth" or (p.is_dir() and any(p.glob("*.pth"))):
         from training import import_reference
 
         return import_reference(p, device=device)
     from training import load_value_function
+    from training.io import resolve_model_json
 
+    if system is None:
+        try:
+            _require_registered_system(resolve_model_json(p), model)
+        except FileNotFoundError:
+            pass  # the loader names the missing file
     return load_value_function(p, device=device, system=system)
+
+
+def _require_registered_system(meta_path: Path, model: str) -> None:
+    """A model whose stored system is not a registered one is loaded with ``--system``: say so
+    in the command line's words (the library's message is about its ``system=`` argument)."""
+    from hj_envs.systems import system_from_spec
+
+    try:
+        spec = json.loads(meta_path.read_text()).get("system")
+    except (OSError, ValueError, AttributeError):
+        return  # the loader names what is wrong with the file
+    if not isinstance(spec, dict) or "name" not in spec:
+        return
+    try:
+        system_from_spec(spec)
+    except ValueError:
+        raise CLIError(f"{model}: its system {spec['name']!r} ({spec.get('mode')}) is not a "
+                       "registered system (hjr list); name its class with --system module:Class, "
+                       "and its parameters with --param KEY=VALUE") from None

@@ -79,6 +79,6 @@ def test_user_system_ground_truth(tmp_path, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(tmp_path))
     out = tmp_path / "gt.npz"
     assert main(["ground-truth", "--system", "my_pusher2:Pusher", "--grid", "31", "--times", "3",
-                 "--accuracy", "low", "--quiet", "--out", str(out)]) == 0
+                 "--accuracy", "low", "--no-progress", "--out", str(out)]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["grid"] == [31, 31] and 0 < info["brt_node_fraction"] < 0.5

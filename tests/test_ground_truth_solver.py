@@ -96,7 +96,7 @@ def test_hjr_ground_truth_cli_writes_a_loadable_file(tmp_path, capsys):
 
     out = tmp_path / "si.npz"
     rc = main(["ground-truth", "single-integrator", "--param", "dim=1", "--grid", "41",
-               "--times", "3", "--accuracy", "high", "--out", str(out), "--quiet"])
+               "--times", "3", "--accuracy", "high", "--out", str(out), "--no-progress"])
     assert rc == 0
     report = json.loads(capsys.readouterr().out)
     vf = load_ground_truth(out, system=SingleIntegrator(dim=1))

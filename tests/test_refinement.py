@@ -151,7 +151,7 @@ def test_hjr_refine_pauses_resumes_and_certifies(tmp_path, capsys):
             "--steps-per-round", "30", "--points", "300", "--focus-points", "50",
             "--band-points", "50", "--supervision-points", "100", "--lr", "1e-3", "--probes",
             "300", "--round-epsilon", "0.05", "--round-beta", "0.01", "--epsilon", "0.05",
-            "--beta", "0.01", "--dt", "0.02", "--threads", "1", "--quiet"]
+            "--beta", "0.01", "--dt", "0.02", "--threads", "1", "--no-progress"]
     assert main(args + ["--max-rounds", "1"]) == 0
     assert "paused" in capsys.readouterr().err
     assert not (tmp_path / "run" / "certificate.json").exists()

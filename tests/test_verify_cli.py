@@ -16,7 +16,7 @@ FIX = Path(__file__).parent / "fixtures"
 def test_cli_writes_a_bound_certificate(tmp_path, capsys):
     out = tmp_path / "cert.json"
     rc = main(["verify", str(FIX / "dubins3d-reach-gt.npz"), "--epsilon", "0.02", "--beta",
-               "1e-3", "--dt", "0.05", "--quiet", "--dt-check-samples", "200",
+               "1e-3", "--dt", "0.05", "--no-progress", "--dt-check-samples", "200",
                "--shard-size", "400", "--validate", "3000", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0 and "delta_hat" in text and "With probability at least" in text
@@ -32,7 +32,7 @@ def test_cli_writes_a_bound_certificate(tmp_path, capsys):
     expect = 791 if cert.method == "paper" else confirm_plan(0.02, 1e-3, 0, cert.max_iterations).n
     assert cert.certified and cert.n_samples == expect and abs(cert.delta) < 0.04
     rc = main(["verify", str(FIX / "dubins3d-reach-gt.npz"), "--epsilon", "0.02", "--beta",
-               "1e-3", "--exact-n", "--robust-k", "2", "--dt", "0.05", "--quiet",
+               "1e-3", "--exact-n", "--robust-k", "2", "--dt", "0.05", "--no-progress",
                "--dt-check-samples", "0", "--json"])
     out_text = capsys.readouterr().out
     raw = json.loads(out_text[out_text.index("\n{") + 1:])
@@ -92,7 +92,7 @@ def test_journal_resumes_to_the_same_result(tmp_path):
 def test_cli_refined_correction(tmp_path, capsys):
     out = tmp_path / "refined.json"
     rc = main(["verify", str(FIX / "dubins3d-avoid-gt.npz"), "--epsilon", "0.05", "--beta",
-               "1e-2", "--dt", "0.05", "--refined", "3", "--refined-train", "1000", "--quiet",
+               "1e-2", "--dt", "0.05", "--refined", "3", "--refined-train", "1000", "--no-progress",
                "--dt-check-samples", "0", "--validate", "2000", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0 and "bin 2:" in text and "recovered volume: uniform" in text

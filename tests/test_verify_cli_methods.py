@@ -8,7 +8,7 @@ import pytest
 from hjr.main import main
 
 FAST = ["--epsilon", "0.05", "--beta", "1e-3", "--dt", "0.01", "--dt-check-samples", "0",
-        "--quiet", "--threads", "1"]
+        "--no-progress", "--threads", "1"]
 
 
 @pytest.mark.parametrize("method", ["pilot", "paper"])
@@ -21,5 +21,5 @@ def test_method_and_band_flags_then_audit(method, tmp_path, capsys):
     assert rec["method"] == method and rec["max_iterations"] == (8 if method == "pilot" else 20)
     band = rec["band"]
     assert band["width"] > 0.02 and band["samples"] > 0 and "band" in out
-    assert main(["audit", str(cert), "--model", "dubins3d-avoid", "--exact", "--quiet"]) == 0
+    assert main(["audit", str(cert), "--model", "dubins3d-avoid", "--exact", "--no-progress"]) == 0
     assert "audit passed: delta_hat" in capsys.readouterr().out

@@ -18,6 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
 from hjr.loading import add_system_arguments, load_model, shipped_certificate, system_from_args
 
@@ -44,7 +45,7 @@ def _cmd_audit(args: argparse.Namespace) -> int:
           + f", bound to {model}")
     if args.no_rerun:
         return 0
-    report = audit(cert, vf, progress=not args.quiet, exact=args.exact)
+    report = audit(cert, vf, progress=args.progress, exact=args.exact)
     print(report.summary())
     if not report.matches:
         print(f"hjr audit: {cert_path} is not reproduced", file=sys.stderr)
@@ -52,8 +53,8 @@ def _cmd_audit(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("audit", help="check a certificate and re-run the verification it records",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(sub, "audit", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("certificate", metavar="CERT",
                    help="certificate JSON, or a shipped model name (its shipped certificate)")
     p.add_argument("--model", default=None,
@@ -68,5 +69,5 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="require bit-identical levels (the issuing machine's arithmetic)")
     p.add_argument("--device", default="cpu", help="torch device of the re-run (default cpu)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: auto)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_progress_arguments(p)
     p.set_defaults(func=_cmd_audit)

@@ -22,7 +22,9 @@ task's start box.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
+from hjr.commands import add_command
 from hjr.errors import CLIError
 
 AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision")
@@ -33,7 +35,7 @@ DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 def _check_args(args: argparse.Namespace) -> None:
     if args.episodes < 1:
         raise CLIError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.margin < 0:
+    if args.margin is not None and not args.margin >= 0:
         raise CLIError(f"--margin must be >= 0, got {args.margin:g}")
     if args.certify_episodes and not 0 < args.certify_episodes < 1:
         raise CLIError(f"--certify-episodes is the episode failure level epsilon, in (0, 1); got "
@@ -49,6 +51,9 @@ def _check_args(args: argparse.Namespace) -> None:
             if getattr(args, opt) is not None:
                 raise CLIError(f"--{opt} applies to the reach models ({', '.join(REACH_MODELS)}), "
                                f"not {args.model}")
+    if args.out and Path(args.out).exists() and not args.force:
+        raise CLIError(f"{args.out} exists; not overwriting it (give another --out, --out '' for "
+                       "no picture, or --force to replace it)")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -67,12 +72,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return _demo_avoid(args, vf, certificate, env_id)
 
 
-def _band(args: argparse.Namespace, certificate, vf):
-    if not args.band:
-        return False
-    from safety_filter.verification.band import shipped_band
+def filtered_env(args: argparse.Namespace, env_id: str, vf, certificate):
+    """The demo's filtered env: :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` at
+    the defaults every filter entry point shares (derived margin, the certificate's band or its
+    shipped band file, switch mode), changed only by ``--margin``, ``--no-band`` and
+    ``--plan-check`` when given."""
+    import gymnasium as gym
 
-    return (shipped_band(args.model, certificate, vf) or {}).get("band") or False
+    from safety_filter.integrations.wrapper import SafetyFilterWrapper
+
+    return SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
+                               band=None if args.band else False, plan_check=args.plan_check)
+
+
+def _print_margin(safe_env) -> None:
+    how = ("given by --margin" if safe_env.margin_source == "explicit"
+           else "derived: the largest one-step value change")
+    print(f"filter margin {safe_env.margin:.4g} ({how})")
 
 
 def _certify(args: argparse.Namespace, safe_env, policy) -> None:
@@ -89,14 +105,12 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     import gymnasium as gym
 
     from safety_filter.evaluation.demo import plot_demo, pursuit_policy, run_episodes
-    from safety_filter.integrations.wrapper import SafetyFilterWrapper
 
     raw_env = gym.make(env_id)
     policy = pursuit_policy(raw_env)
     raw = run_episodes(raw_env, policy, args.episodes, args.seed)
-    band = _band(args, certificate, vf)
-    safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
-                                   band=band, plan_check=args.plan_check)
+    safe_env = filtered_env(args, env_id, vf, certificate)
+    band = safe_env.band_delta is not None
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
     print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}..")
     print(f"certified level delta = {certificate['delta']:+.4f}  "
@@ -104,6 +118,7 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     if band:
         print(f"band certificate: the filter switches at {safe_env.delta:+.4f} "
               f"(band-specific level; --no-band for the certified level)")
+    _print_margin(safe_env)
     print(f"{'':22s}{'failure rate':>14s}{'success rate':>14s}{'mean return':>13s}"
           f"{'interventions':>15s}")
     for name, st in (("greedy", raw), ("greedy + filter", filtered)):
@@ -127,12 +142,10 @@ def _demo_reach(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
 
     from safety_filter.evaluation.demo import REACH_AGENTS, plot_reach_demo, run_reach_episodes
     from safety_filter.integrations.starts import in_certified_set, sample_certified_starts
-    from safety_filter.integrations.wrapper import SafetyFilterWrapper
     from safety_filter.verification.scenario import clopper_pearson_upper
 
-    band = _band(args, certificate, vf)
-    safe_env = SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
-                                   band=band)
+    safe_env = filtered_env(args, env_id, vf, certificate)
+    band = safe_env.band_delta is not None
     level = float(safe_env.delta)  # the level the filter switches at (band-specific with a band)
 
     def classify(state: np.ndarray) -> bool:
@@ -162,6 +175,7 @@ def _demo_reach(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     if band and level != float(certificate["delta"]):
         print(f"band certificate: the filter switches at {level:+.4f} (band-specific level; "
               f"--no-band for the certified level); starts are classified at that level")
+    _print_margin(safe_env)
     n_cert = sum(filtered.certified)
     print(f"starts in the certified reach set {{V(x, T) < {level:+.4f}}}: {n_cert}/{args.episodes}")
     print(f"{'':18s}{'landed':>8s}{'missed':>8s}{'deadline':>10s}{'off domain':>12s}"
@@ -197,9 +211,8 @@ def _demo_reach(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="an agent with and without the safety filter "
-                                    "(shipped verified model)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(sub, "demo", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="dubins3d-avoid", choices=DEMO_MODELS,
                    help="shipped verified model (and its env); default dubins3d-avoid")
     p.add_argument("--agent", default=None, choices=("random", "zero"),
@@ -210,14 +223,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "uniform on the certified reach set")
     p.add_argument("--episodes", type=int, default=20, help="episodes per agent (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
+    p.add_argument("--margin", type=float, default=None,
+                   help="filter margin in value units (default: derived, the model's largest "
+                        "one-step value change, as every filter entry point defaults to)")
     p.add_argument("--band", action=argparse.BooleanOptionalAction, default=True,
                    help="use the shipped band certificate's level inside the band where it "
                         "raised it (default on)")
     p.add_argument("--plan-check", type=int, default=0, metavar="H",
                    help="avoid models: simulate each backup plan as it starts for H horizons and "
                         "rescue the rows whose plan fails (default 0: off)")
-    p.add_argument("--out", default="demo.png", help="PNG of the paths ('' for none)")
+    p.add_argument("--out", default="demo.png",
+                   help="PNG of the paths (default demo.png; '' for none; an existing file is "
+                        "refused unless --force)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     p.add_argument("--certify-episodes", type=float, default=0.0, metavar="EPSILON",
                    help="also bound the filtered agent's episode failure probability by "
                         "EPSILON in (0, 1) (N = ln(beta) / ln(1 - EPSILON) episodes)")

@@ -22,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
 from hjr.loading import (
     add_system_arguments,
@@ -46,7 +47,7 @@ def _cmd_ground_truth(args: argparse.Namespace) -> int:
     try:
         grid = args.grid if len(args.grid) > 1 else args.grid[0]
         vf = solve(system, grid_points=grid, horizon=args.horizon, times=args.times,
-                   accuracy=args.accuracy, progress_bar=not args.quiet)
+                   accuracy=args.accuracy, progress_bar=args.progress)
     except GroundTruthUnavailableError as e:
         print(f"hjr ground-truth: {e}", file=sys.stderr)
         return 3
@@ -133,9 +134,9 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("ground-truth", help="solve a <= 4-D system's BRT on a grid (hj_reachability)",
-                       description="Solve the backward reachable tube on a grid and save it as "
-                                   ".npz + .json. Needs: pip install 'hj-envs[ground-truth]'.")
+    p = add_command(sub, "ground-truth",
+                    description="Solve the backward reachable tube on a grid and save it as "
+                                ".npz + .json. Needs: pip install 'hj-envs[ground-truth]'.")
     p.add_argument("system_name", nargs="?", default=None, metavar="SYSTEM",
                    help="registry name (see `hjr list`) or module:Class")
     add_system_arguments(p)
@@ -147,12 +148,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    choices=["low", "medium", "high", "very_high"],
                    help="hj_reachability's spatial accuracy (default very_high)")
     p.add_argument("--out", required=True, help="output .npz (the .json is written beside it)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_progress_arguments(p)
     p.set_defaults(func=_cmd_ground_truth)
 
-    q = sub.add_parser("plot", help="the paper's figures as PNG",
-                       description="Slices of learned / recovered / ground-truth BRTs, the 9-D "
-                                   "minimum-distance histogram, rocket slices with trajectories.")
+    q = add_command(sub, "plot",
+                    description="Slices of learned / recovered / ground-truth BRTs, the 9-D "
+                                "minimum-distance histogram, rocket slices with trajectories.")
     q.add_argument("figure", choices=["dubins3d", "multivehicle", "histogram", "rocket", "slices"],
                    help="which figure; 'slices' works for any system (x0-x1 panels)")
     q.add_argument("--learned", help="learned model (or any ground-truth .npz)")

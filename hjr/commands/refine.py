@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 
+from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
 from hjr.loading import add_system_arguments, load_model, system_from_args
 
@@ -70,7 +71,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         raise CLIError(f"{vf.system.name} has a disturbance: rollouts give no bound on its value, "
                        "so the rollout supervision does not apply")
     config = RefineConfig(**{k: getattr(args, k) for k in _CONFIG_ARGS},
-                          progress=not args.quiet)
+                          progress=args.progress)
     from safety_filter.verification.rollout import RolloutConfig
     from safety_filter.verification.round_evaluation import scenario_evaluator
 
@@ -100,7 +101,7 @@ def _certify(args: argparse.Namespace, res, rollout, key) -> int:
     from training.io import save_value_function
 
     vf, result, chosen, volumes = certify_final(res, args.epsilon, args.beta, args.seed,
-                                                rollout_config=rollout, progress=not args.quiet)
+                                                rollout_config=rollout, progress=args.progress)
     result.extra["refinement"] = {"best_round": res.best_round, "stopped": res.stopped,
                                   "rounds": len(res.history), "certified_round": chosen,
                                   "certified_volumes": {str(k): v for k, v in volumes.items()}}
@@ -111,7 +112,7 @@ def _certify(args: argparse.Namespace, res, rollout, key) -> int:
     model_dir = Path(args.out) / "final"
     save_value_function(vf, model_dir, metadata={"refine": {"certified_round": chosen}})
     if args.validate and result.certified:
-        report = validate(vf, result, args.validate, args.seed, progress=not args.quiet)
+        report = validate(vf, result, args.validate, args.seed, progress=args.progress)
         result.extra["validation"] = report.to_dict()
         print(report.summary())
     cert = Path(args.out) / "certificate.json"
@@ -127,8 +128,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     from training.retraining import RefineConfig
 
     d = RefineConfig()
-    p = sub.add_parser("refine", help="verification-guided refinement of a value network",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(sub, "refine", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", metavar="MODEL",
                    help="shipped model name, run directory or model file (a neural network)")
     add_system_arguments(p)
@@ -179,5 +180,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sign", default=None, metavar="KEY.pem",
                    help="sign the final certificate with this Ed25519 private key")
     p.add_argument("--json", action="store_true", help="also print the round history as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_progress_arguments(p)
     p.set_defaults(func=_cmd_refine)

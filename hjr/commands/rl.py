@@ -13,8 +13,11 @@ cost rate and the failed episodes (``safety/...``; TensorBoard under ``--out`` w
 The filter uses the shipped verified model of the env's system (``--model`` to name another
 shipped model, a run directory or a model file, with ``--certificate``). Under ``--out`` each run
 keeps its trained model (``<label>/model.zip``), a CSV of its training episodes
-(``<label>/episodes.csv``), TensorBoard logs when ``tensorboard`` is installed, and
-``summary.json``. Ctrl-C or SIGTERM saves the model and episodes so far. Needs the ``rl`` extra.
+(``<label>/episodes.csv``), TensorBoard logs named by run (``tensorboard/unfiltered_1``,
+``tensorboard/filtered_1``; ``tensorboard`` comes with the ``rl`` extra) and ``summary.json``
+(``timesteps`` requested, ``timesteps_run`` run: SB3 learns in whole rollouts, so it rounds the
+request up, and says so first). Ctrl-C or SIGTERM saves the model and episodes so far. Needs the
+``rl`` extra.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import json
 import sys
 from pathlib import Path
 
+from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
 
 ALGOS = ("PPO", "SAC")
@@ -63,8 +67,14 @@ def _filter_model(args: argparse.Namespace, preset: str | None):
         vf = load_model(args.model)
         return vf, read_certificate(args.certificate, vf)
     if model not in verified_names():
+        from hjr.loading import describe_shipped
+
+        if args.model:
+            raise CLIError(f"--model {args.model} is not a shipped verified model, so it needs "
+                           "--certificate CERT.json (its certificate: hjr verify "
+                           f"{args.model} --out CERT.json); shipped: {describe_shipped()}")
         raise CLIError(f"no shipped verified model for {args.env!r}; shipped: "
-                       f"{', '.join(verified_names())} (or give --model MODEL --certificate CERT)")
+                       f"{describe_shipped()} (or give --model MODEL --certificate CERT.json)")
     return load_verified(model)
 
 
@@ -75,7 +85,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CLIError("hjr rl needs stable-baselines3: pip install 'hj-envs[rl]'") from None
     if args.timesteps < 1:
         raise CLIError(f"--timesteps must be >= 1, got {args.timesteps}")
-    if args.margin < 0:
+    if args.margin is not None and not args.margin >= 0:
         raise CLIError(f"--margin must be >= 0, got {args.margin:g}")
     if args.n_envs < 1:
         raise CLIError(f"--n-envs must be >= 1, got {args.n_envs}")
@@ -99,7 +109,8 @@ def _save(rep, out: Path | None, label: str) -> dict:
         rep.write_episodes_csv(d / "episodes.csv")
         s = {**s, "model": str(d / "model.zip"), "episodes_csv": str(d / "episodes.csv")}
     return {"label": label, "env": rep.env_id, "algo": rep.algo, "seed": rep.seed,
-            "timesteps": rep.timesteps, "filtered": rep.filtered, "interrupted": rep.interrupted,
+            "timesteps": rep.timesteps, "timesteps_run": rep.steps_run, "filtered": rep.filtered,
+            "interrupted": rep.interrupted,
             **s}
 
 
@@ -111,7 +122,7 @@ def _cmd_rl(args: argparse.Namespace) -> int:
     if any(runs):
         vf, cert = _filter_model(args, preset)
     from hj_envs.cpu import set_threads
-    from safety_filter.evaluation.rl import AgentInterrupted, train_agent
+    from safety_filter.evaluation.rl import AgentInterrupted, planned_timesteps, train_agent
 
     set_threads(args.threads)
     out = Path(args.out) if args.out else None
@@ -120,16 +131,22 @@ def _cmd_rl(args: argparse.Namespace) -> int:
         tb = str(out / "tensorboard")
     print(f"{env_id}: {args.algo}, {args.timesteps} steps, seed {args.seed}, "
           f"{args.n_envs} env{'s' if args.n_envs > 1 else ''}")
+    steps, unit = planned_timesteps(args.algo, args.timesteps, args.n_envs)
+    if steps is not None and steps != args.timesteps:
+        what = "n_steps x n_envs" if args.algo == "PPO" else "train_freq x n_envs"
+        print(f"requested {args.timesteps} steps, SB3 will run {steps} (a multiple of {what} = "
+              f"{unit}: SB3 collects whole rounds of that many steps)")
     rows = []
     for with_filter in runs:
         label = "filtered" if with_filter else "unfiltered"
         try:
             rep = train_agent(env_id, args.algo, args.timesteps, args.seed,
                               vf if with_filter else None, cert, args.margin,
-                              tensorboard_log=tb, progress_bar=False if args.quiet else None,
+                              tensorboard_log=tb, progress_bar=None if args.progress else False,
                               n_envs=args.n_envs,
                               replay_action=args.replay_action if with_filter else "agent",
-                              override_penalty=args.override_penalty if with_filter else 0.0)
+                              override_penalty=args.override_penalty if with_filter else 0.0,
+                              tb_log_name=label)
         except AgentInterrupted as e:
             rows.append(_save(e.report, out, label))
             where = f"; model and episodes so far saved under {out}" if out else ""
@@ -158,8 +175,8 @@ def _cmd_rl(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("rl", help="train an SB3 agent with/without the safety filter; count failures",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(sub, "rl", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("env", nargs="?", default="dubins3d-avoid",
                    help="env preset name (dubins3d-avoid, ...) or hj_envs env id")
     p.add_argument("--algo", default="PPO", choices=ALGOS, help="SB3 algorithm (default PPO)")
@@ -169,8 +186,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the filter's model (default: the env's shipped verified model)")
     p.add_argument("--certificate", default=None,
                    help="certificate of --model when it is not a shipped model")
-    p.add_argument("--margin", type=float, default=0.02,
-                   help="filter margin in value units (default 0.02)")
+    p.add_argument("--margin", type=float, default=None,
+                   help="filter margin in value units (default: derived, the model's largest "
+                        "one-step value change, as every filter entry point defaults to)")
     p.add_argument("--n-envs", type=int, default=1,
                    help="parallel envs; > 1 trains on the native batched env with the batched "
                         "filter (default 1: one Gymnasium env)")
@@ -185,5 +203,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None,
                    help="keep models, episode CSVs, summary.json (and TensorBoard logs) here")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: auto)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_progress_arguments(p)
     p.set_defaults(func=_cmd_rl)

@@ -16,6 +16,7 @@ import json
 import shlex
 import sys
 
+from hjr.commands import add_command
 from hjr.errors import CLIError
 from hjr.loading import parse_params, resolve_system
 
@@ -84,8 +85,8 @@ def _cmd_import_reference(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     from training.config import add_config_arguments, preset_names
 
-    p = sub.add_parser("train", help="train a DeepReach value function",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(sub, "train", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("system_name", nargs="?", default=None, metavar="SYSTEM",
                    help="registry name, e.g. dubins3d-avoid (see `hjr list`), or module:Class")
     p.add_argument("--system", default=None, metavar="MODULE:CLASS",
@@ -104,8 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_arguments(p)
     p.set_defaults(func=_cmd_train)
 
-    q = sub.add_parser("import-reference",
-                       help="convert a published DeepReach reference network to safetensors+JSON")
+    q = add_command(sub, "import-reference")
     q.add_argument("directory", help="reference dir with config.json and one .pth state dict")
     q.add_argument("--out", required=True, help="output directory (model.json + model.safetensors)")
     q.set_defaults(func=_cmd_import_reference)

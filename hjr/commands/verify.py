@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 
+from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
 from hjr.loading import add_system_arguments, load_model, system_from_args
 
@@ -63,8 +64,19 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     vf = load_model(args.model, args.device, system_from_args(args))
     state = training_state(vf)
     _warn_training_state(state)
-    config = RolloutConfig(dt=args.dt, integrator=args.integrator, batch_size=args.batch_size,
-                           domain_exit=args.domain_exit)
+    try:
+        config = RolloutConfig(dt=args.dt, integrator=args.integrator, batch_size=args.batch_size,
+                               domain_exit=args.domain_exit, random_signals=args.random_signals,
+                               signal_period=args.signal_period,
+                               falsifier_iterations=args.falsifier_iterations,
+                               falsifier_samples=args.falsifier_samples,
+                               falsifier_pieces=args.falsifier_pieces,
+                               adversary_seed=args.adversary_seed)
+    except ValueError as e:
+        raise CLIError(str(e).replace("RolloutConfig: ", "")) from None
+    if config.has_family and vf.system.disturbance_set is None:
+        raise CLIError(f"--random-signals and --falsifier-iterations need a system with a "
+                       f"disturbance input; {vf.system.name} has none")
     executor = "ray" if args.ray else "local"
     if args.refined:
         return _refined(args, vf, config, executor)
@@ -75,7 +87,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
                         slack=args.slack, focus=args.focus, rollout_config=config,
                         shard_size=args.shard_size, executor=executor,
                         dt_check_samples=args.dt_check_samples, device=args.device,
-                        progress=not args.quiet, journal=args.journal)
+                        progress=args.progress, journal=args.journal)
     except KeyboardInterrupt:
         if args.journal:
             print(f"hjr verify: interrupted; finished shards are in {args.journal}: rerun the same "
@@ -87,18 +99,18 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
         attach_band(result, vf, margin=args.band_margin, width=args.band_width,
                     epsilon=args.band_epsilon, executor=executor, shard_size=args.shard_size,
-                    device=args.device, progress=not args.quiet)
+                    device=args.device, progress=args.progress)
     print(result.summary())
     if args.validate and result.certified:
         report = validate(vf, result, args.validate, args.seed, device=args.device,
-                          progress=not args.quiet)
+                          progress=args.progress)
         result.extra["validation"] = report.to_dict()
         print(report.summary())
     if args.out:
         write_certificate(result, args.out, private_key=key)
         print(f"certificate written to {args.out}{' (signed)' if args.sign else ''}")
-    if args.json:
-        print(json.dumps(result.to_dict(), indent=1))
+    if args.json:  # asked for by name: printed even with --quiet
+        print(json.dumps(result.to_dict(), indent=1), file=getattr(args, "_stdout", sys.stdout))
     return 0 if result.certified else 1
 
 
@@ -113,7 +125,7 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
                          method=args.method, max_iterations=args.max_iterations,
                          shard_size=args.shard_size,
                          executor=executor, dt_check_samples=args.dt_check_samples,
-                         device=args.device, progress=not args.quiet)
+                         device=args.device, progress=args.progress)
     print("uniform correction:\n" + res.uniform.summary())
     for b, (r, f) in enumerate(zip(res.bins, res.bin_fractions)):
         print(f"bin {b}: {f:.3f} of the domain, delta_b = {r.delta:.6g} ({r.status}, "
@@ -126,7 +138,7 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
         from safety_filter.verification.validate import validate_refined
 
         report = validate_refined(vf, res, args.validate, args.seed, device=args.device,
-                                  progress=not args.quiet)
+                                  progress=args.progress)
         out["validation"] = report.to_dict()
         print(report.summary())
     if args.out:
@@ -136,8 +148,8 @@ def _refined(args: argparse.Namespace, vf, config, executor) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("verify", help="scenario-optimisation verification, writes a certificate",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(sub, "verify", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", metavar="MODEL",
                    help="shipped model name, run directory, model file, ground-truth .npz or "
                         "reference directory")
@@ -179,6 +191,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--domain-exit", default="reach-fails", choices=("reach-fails", "ignore"),
                    help="reach-fails (default): a reach rollout that leaves the domain before the "
                         "target fails, as in the envs; ignore: integrate outside the domain")
+    fam = p.add_argument_group(
+        "adversary family (systems with a disturbance input)",
+        "a state fails if it fails against any member: the best response to the learned value "
+        "(always), R seeded random bang-bang signals, a per-state cross-entropy falsifier")
+    fam.add_argument("--random-signals", type=int, default=0, metavar="R",
+                     help="random bang-bang disturbance signals tried per state (default 0)")
+    fam.add_argument("--signal-period", type=float, default=0.05, metavar="S",
+                     help="their switching period in seconds (default 0.05)")
+    fam.add_argument("--falsifier-iterations", type=int, default=0, metavar="I",
+                     help="cross-entropy falsifier iterations per state (default 0: off)")
+    fam.add_argument("--falsifier-samples", type=int, default=8, metavar="M",
+                     help="disturbance sequences per state and iteration (default 8)")
+    fam.add_argument("--falsifier-pieces", type=int, default=10, metavar="P",
+                     help="piecewise-constant pieces of a falsifier sequence (default 10)")
+    fam.add_argument("--adversary-seed", type=int, default=0,
+                     help="seed of the signals and the falsifier (default 0; independent of "
+                          "--seed, which draws the states)")
     p.add_argument("--shard-size", type=int, default=8192, help="states per shard")
     p.add_argument("--dt-check-samples", type=int, default=2000,
                    help="states re-run at dt/2 (0: skip)")
@@ -199,6 +228,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, metavar="CERT.json", help="certificate path")
     p.add_argument("--sign", default=None, metavar="KEY.pem",
                    help="sign the certificate with this Ed25519 private key (hjr keygen)")
-    p.add_argument("--json", action="store_true", help="also print the certificate")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--json", action="store_true",
+                   help="also print the certificate (with --quiet: only the certificate)")
+    add_progress_arguments(p)
     p.set_defaults(func=_cmd_verify)
