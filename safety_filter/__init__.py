@@ -23,6 +23,7 @@ from safety_filter.filtering.info import FilterInfo
 from safety_filter.integrations.vector import VectorSafetyFilterWrapper
 from safety_filter.integrations.wrapper import SafetyFilterWrapper, delta_from_certificate
 from safety_filter.trust.certificate import SCHEMA_VERSION
+from safety_filter.trust.policy import UnsignedCertificateWarning, trust_key
 from safety_filter.verification.band import attach_band, certify_band
 from safety_filter.verification.refined import RefinedResult, refined_verify
 from safety_filter.verification.result import load_certificate
@@ -39,10 +40,10 @@ from safety_filter.verification.verify import EmptyLevelSetError, VerificationRe
 
 __all__ = [
     "SCHEMA_VERSION", "EmptyLevelSetError", "EpisodeCertificate", "FilterInfo", "RefinedResult",
-    "RolloutConfig", "RolloutResult", "SafetyFilter", "SafetyFilterWrapper", "ValidationReport",
-    "VectorSafetyFilterWrapper",
+    "RolloutConfig", "RolloutResult", "SafetyFilter", "SafetyFilterWrapper",
+    "UnsignedCertificateWarning", "ValidationReport", "VectorSafetyFilterWrapper",
     "VerificationResult", "attach_band", "certify_band", "certify_episodes", "check_dt",
     "clopper_pearson_upper", "confirm_plan", "delta_from_certificate", "exact_sample_count",
     "load_certificate", "paper_sample_count", "refined_verify", "rollout", "sample_count",
-    "validate", "verify",
+    "trust_key", "validate", "verify",
 ]

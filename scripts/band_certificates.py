@@ -4,10 +4,12 @@ For each shipped verified model: the band width ``w = margin + the largest one-s
 (the env's own step, ``safety_filter.verification.band.band_width``), the band certificate at the shipped
 certificate's ``(epsilon, beta)`` and rollout settings (``certify_band``), written as the sealed
 band file ``safety_filter/certificates/<name>.band.json`` beside the (signed, unchanged)
-certificate. With ``--episodes``: the filtered greedy agent of ``hjr demo --model
-multi-vehicle-collision`` behind the band-aware filter, certified per episode
-(``certify_episodes``, epsilon 0.01, beta 1e-6: 1,375 episodes, seeds from 1,000,000 as the demo
-uses). Results JSON in benchmarks/results/band_certificates.json.
+certificate, signed with the project's private key (``--key``, default ``.keys/hjr-project.pem``:
+shipped band files must carry a trusted signature, :mod:`safety_filter.trust.policy`). With
+``--episodes``: the filtered greedy agent of ``hjr demo --model multi-vehicle-collision`` behind
+the band-aware filter, certified per episode (``certify_episodes``, epsilon 0.01, beta 1e-6:
+1,375 episodes, seeds from 1,000,000 as the demo uses). Results JSON in
+benchmarks/results/band_certificates.json.
 
     python scripts/band_certificates.py                      # all four, then
     python scripts/band_certificates.py --models multi-vehicle-collision --episodes --no-write
@@ -29,8 +31,12 @@ RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "band
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--models", nargs="+", default=list(SHIPPED))
-    p.add_argument("--margin", type=float, default=0.02, help="the filter's margin (hjr demo's)")
+    p.add_argument("--margin", type=float, default=None,
+                   help="the filter's margin (default: the derived margin every filter entry point "
+                        "takes by default, SafetyFilter.default_margin, per model)")
     p.add_argument("--no-write", action="store_true", help="do not (re)write the band files")
+    p.add_argument("--key", default=str(Path(__file__).resolve().parents[1] / ".keys" / "hjr-project.pem"),
+                   help="private key that signs the band files (default .keys/hjr-project.pem)")
     p.add_argument("--episodes", action="store_true",
                    help="also certify the 9-D filtered demo agent's episodes (band-aware filter)")
     p.add_argument("--json", default=str(RESULTS))
@@ -41,19 +47,26 @@ def main(argv=None) -> int:
     import hj_envs  # noqa: F401  (registers the envs)
     from hj_envs.envs import ENV_PRESETS
     from safety_filter.trust.shipped import certificate_path, load_verified
+    from safety_filter.trust.signing import load_private_key
     from safety_filter.verification.band import band_path, band_width, certify_band, load_band, write_band
 
+    key = None if args.no_write else load_private_key(args.key)  # a bad key fails before the work
     out = json.loads(Path(args.json).read_text()) if Path(args.json).is_file() else {}
     out.setdefault("models", {})
     for name in args.models:
         t0 = time.perf_counter()
         vf, cert = load_verified(name)
         env = gym.make(ENV_PRESETS[name][2])
-        wd = band_width(vf, env, float(cert["delta"]), args.margin)
+        margin = args.margin
+        if margin is None:  # the default filter's margin (at its level: the shipped band's)
+            from safety_filter import SafetyFilter
+
+            margin = SafetyFilter.for_env(env, vf, cert).margin
+        wd = band_width(vf, env, float(cert["delta"]), margin)
         band = certify_band(vf, cert, wd["width"], margin=wd["margin"],
                             step_change=wd["step_change"])
         if not args.no_write:
-            write_band(band_path(certificate_path(name)), cert, band)
+            write_band(band_path(certificate_path(name)), cert, band, private_key=key)
         rec = {k: band[k] for k in ("width", "margin", "step_change", "delta", "epsilon", "beta",
                                     "samples", "failures_at_delta", "bound_at_delta",
                                     "band_fraction_at_delta", "filter_delta", "raised", "status",
@@ -81,10 +94,10 @@ def main(argv=None) -> int:
             out["models"][name]
         t0 = time.perf_counter()
         env = SafetyFilterWrapper(gym.make(ENV_PRESETS[name][2]), vf, cert, margin=args.margin,
-                                  band=band)
+                                  band=band)  # margin None: the derived default
         ep = certify_episodes(env, pursuit_policy(env), 0.01, 1e-6, seed=1_000_000)
         out["episodes_9d"] = {"filter_delta": env.delta, "certified_delta": env.certified_delta,
-                              "band_delta": env.band_delta, "margin": args.margin,
+                              "band_delta": env.band_delta, "margin": env.margin,
                               "episodes": ep.episodes, "failures": ep.failures,
                               "failure_bound": ep.failure_bound, "beta": ep.beta,
                               "certified_at_0.01": ep.certified, "successes": ep.successes,

@@ -128,3 +128,25 @@ def test_family_settings_are_checked_and_default_to_the_best_response():
         calm = Dubins3D()
         rollout(AnalyticValueFunction(calm, lambda x, tau: calm.target(x), name="l"),
                 calm.sample_domain(4), RolloutConfig(random_signals=1))
+
+
+def test_a_family_certificate_names_its_adversary_and_audits_exactly():
+    from safety_filter import verify
+    from safety_filter.verification.audit import audit
+    from safety_filter.verification.result import record_to_result
+
+    s = Dubins3D(wind=WIND)
+    vf = AnalyticValueFunction(s, lambda x, tau: s.target(x), name="l")
+    cfg = RolloutConfig(dt=0.01, random_signals=2, signal_period=0.25, falsifier_iterations=1,
+                        falsifier_samples=4, falsifier_pieces=2)
+    res = verify(vf, 0.1, 1e-2, seed=0, method="paper", rollout_config=cfg, progress=False,
+                 dt_check_samples=0)
+    d = res.to_dict()
+    assert d["adversary"]["members"] == ["best-response", "random", "falsifier"]
+    assert "not a worst case over all disturbance signals" in d["guarantee"]
+    assert "2 random bang-bang signals" in d["guarantee"]
+    again = record_to_result(d)
+    assert again.adversary == d["adversary"]
+    assert res.certified and res.delta > 0
+    report = audit(d, vf, exact=True)
+    assert report.matches, report.summary()

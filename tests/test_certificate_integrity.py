@@ -64,9 +64,11 @@ def test_shipped_certificates_are_signed_by_the_project_key(name, tmp_path):
     forged = seal(dict(cert, delta=-1.0))
     path = tmp_path / "forged.json"
     path.write_text(json.dumps(forged))
-    assert load_certificate(path, vf).delta == -1.0  # intact as a sealed file ...
+    assert load_certificate(path, vf, trust="none").delta == -1.0  # intact as a sealed file ...
     with pytest.raises(ValueError, match="not signed"):
         load_certificate(path, vf, public_key="project")  # ... but not the project's
+    with pytest.raises(ValueError, match="not signed, but it claims to be the shipped model"):
+        load_certificate(path, vf)  # and the default trust policy refuses it (shipped weights)
     path.write_text(json.dumps(seal(dict(cert, delta=-1.0), other_private)))
     with pytest.raises(ValueError, match="signed by key"):
         load_certificate(path, vf, public_key="project")
@@ -86,7 +88,7 @@ def test_verify_sign_then_audit_reproduces_and_catches_a_forgery(tmp_path, capsy
     assert record["signature"]["key_id"] and record["extra"]["training_state"]["complete"]
     capsys.readouterr()
     assert main(["audit", str(cert), "--model", "dubins3d-avoid", "--public-key", str(pub),
-                 "--quiet"]) == 0
+                 "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "signature valid" in out and "audit passed: delta_hat" in out  # bit-exact
     # a consistent forgery (re-sealed, another seed claimed): the re-run shows what differs
@@ -94,7 +96,7 @@ def test_verify_sign_then_audit_reproduces_and_catches_a_forgery(tmp_path, capsy
     raw["seed"] = raw["seed"] + 1
     forged = tmp_path / "forged.json"
     forged.write_text(json.dumps(seal(raw)))
-    assert main(["audit", str(forged), "--model", "dubins3d-avoid", "--quiet"]) == 1
+    assert main(["audit", str(forged), "--model", "dubins3d-avoid", "--no-progress"]) == 1
     out = capsys.readouterr().out
     assert "audit FAILED" in out and ("delta" in out or "iteration" in out)
     assert main(["audit", str(forged), "--model", "dubins3d-avoid", "--public-key", str(pub),

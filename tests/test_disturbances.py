@@ -187,3 +187,63 @@ def test_vector_rows_match_single_envs_with_random_wind():
             o, *_, inf = e.step(a[i])
             np.testing.assert_array_equal(inf["disturbance"], info["disturbance"][i])
             np.testing.assert_allclose(o, obs[i], rtol=0, atol=1e-6)
+
+
+def test_registry_names_prefer_the_factory_whose_own_choices_match():
+    from hj_envs.systems import registry_name
+
+    for name in ("dubins3d-avoid", "dubins3d-reach", "dubins3d-avoid-wind", "air3d"):
+        assert registry_name(make_system(name)) == name
+    assert registry_name(Dubins3D(wind=0.05)) == "dubins3d-avoid"  # a wind of its own
+    assert registry_name(Dubins3D(mode="reach", wind=0.05)) == "dubins3d-reach"
+
+
+def _greedy_evader(obs):
+    """Steer at the waypoint (obs[3:5], in the evader's frame), ignoring the pursuer."""
+    return np.array([np.clip(3.0 * math.atan2(obs[4], obs[3]), -1.0, 1.0)], dtype=np.float32)
+
+
+def test_air3d_env_frames_agree_and_the_chased_greedy_evader_is_caught():
+    import gymnasium as gym
+
+    env = gym.make("hj_envs/Air3D-v0")  # default: a pure-pursuit pursuer
+    base = env.unwrapped
+    assert base.observation_space.shape == (5,) and base.task.extra_names == ("X", "Y", "Theta")
+    caught = 0
+    for ep in range(20):
+        obs, _ = env.reset(seed=ep)
+        while True:
+            obs, _, term, trunc, info = env.step(_greedy_evader(obs))
+            # the observation starts with the relative state, the filter's state
+            np.testing.assert_allclose(obs[:3], base.state, atol=1e-6)
+            ex, ey, th = base.task_state
+            wx, wy = 2.0 - ex, -ey
+            np.testing.assert_allclose(
+                obs[3:], [math.cos(th) * wx + math.sin(th) * wy,
+                          -math.sin(th) * wx + math.cos(th) * wy], atol=1e-5)
+            if term or trunc:
+                caught += info["cost"] > 0
+                break
+    assert caught == 20  # the straight path meets the pursuer
+
+
+def test_air3d_vector_env_matches_single_envs():
+    import gymnasium as gym
+
+    n = 4
+    vec = gym.make_vec("hj_envs/Air3D-v0", num_envs=n, vectorization_mode="vector_entry_point",
+                       disturbance="random")
+    singles = [gym.make("hj_envs/Air3D-v0", disturbance="random") for _ in range(n)]
+    vobs, _ = vec.reset(seed=3)
+    sobs = np.stack([e.reset(seed=3 + i)[0] for i, e in enumerate(singles)])
+    np.testing.assert_allclose(vobs, sobs, atol=1e-6)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+        vobs, vr, vterm, _, vinfo = vec.step(a)
+        for i, e in enumerate(singles):
+            if vterm[i]:
+                continue
+            o, r, *_ = e.step(a[i])
+            np.testing.assert_allclose(vobs[i], o, atol=1e-5)
+            assert abs(vr[i] - r) < 1e-5

@@ -18,6 +18,7 @@ PUBLIC = {
     "RolloutResult": "safety_filter.verification.rollout",
     "SafetyFilter": "safety_filter.filtering.core",
     "SafetyFilterWrapper": "safety_filter.integrations.wrapper",
+    "UnsignedCertificateWarning": "safety_filter.trust.policy",
     "ValidationReport": "safety_filter.verification.validate",
     "VectorSafetyFilterWrapper": "safety_filter.integrations.vector",
     "VerificationResult": "safety_filter.verification.result",
@@ -34,6 +35,7 @@ PUBLIC = {
     "refined_verify": "safety_filter.verification.refined",
     "rollout": "safety_filter.verification.rollout",
     "sample_count": "safety_filter.verification.scenario",
+    "trust_key": "safety_filter.trust.policy",
     "validate": "safety_filter.verification.validate",
     "verify": "safety_filter.verification.verify",
 }

@@ -108,7 +108,7 @@ def test_certificate_forms_and_mismatches():
 def test_safe_action_is_the_optimal_control():
     env, system = avoid_env()
     vf = analytic_value_function(system)
-    filtered = SafetyFilterWrapper(env, vf, 0.0)
+    filtered = SafetyFilterWrapper(env, vf, 0.0, margin=0.0)
     filtered.reset(options={"state": [0.3, 0.4]})
     a = filtered.safe_action()
     # the avoid-optimal control moves straight away from the disk centre, at full speed
@@ -189,7 +189,7 @@ def test_avoid_filter_runs_the_verified_time_varying_backup_plan():
     dt, T = env.task.dt, system.horizon
     # level 100: no action ever passes and no state is certified (V(x, T) is about 50), so the
     # plan runs to its end, then applies tau = T (expired, no restart) on every later step
-    filtered = SafetyFilterWrapper(env, vf, 100.0)
+    filtered = SafetyFilterWrapper(env, vf, 100.0, margin=0.0)
     filtered.reset(seed=0)
     taus = []
     for _ in range(25):
@@ -209,7 +209,7 @@ def test_avoid_filter_runs_the_verified_time_varying_backup_plan():
     np.testing.assert_allclose(taus, expect, atol=1e-9)
     assert filtered.restarts == 0 and filtered.expired_steps == len(taus) - n_plan
     # level -100: every action passes and no plan is ever started
-    filtered = SafetyFilterWrapper(env, vf, -100.0)
+    filtered = SafetyFilterWrapper(env, vf, -100.0, margin=0.0)
     filtered.reset(seed=0)
     _, _, _, _, info = filtered.step(np.zeros(2, dtype=np.float32))
     assert not info["filter_active"] and info["backup_tau"] is None

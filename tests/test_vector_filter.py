@@ -152,6 +152,21 @@ def test_batched_filter_matches_single_wrapper(verified, name):
     assert rec["state_diff"] <= 1e-12, rec
 
 
+@pytest.mark.parametrize("name", ["dubins3d-avoid", "dubins3d-reach"])
+def test_batched_filter_matches_single_wrapper_at_defaults(verified, name):
+    """The comparison above at both wrappers' defaults (``margin=None``, the default of both:
+    the derived margin; the shipped band level), 16 rows x 120 steps: the same filter, and the
+    same decisions, applied actions, backup taus and observations on every row-step."""
+    vf, cert = verified(name)
+    rec, venv, singles = run_pair(name, vf, cert, b=16, steps=120, margin=None)
+    assert venv.margin_source.startswith("step_value_change") and venv.margin > 0
+    assert all(e.margin == venv.margin and e.delta == venv.delta for e in singles)
+    assert rec["resets"] > 0 and rec["active"] > 20, rec
+    assert rec["active_mismatch"] == 0 and rec["obs_mismatch"] == 0, rec
+    assert rec["exact_actions"] and rec["action_diff"] == 0.0, rec
+    assert rec["tau_diff"] == 0.0 and rec["tau_mismatch"] == 0, rec
+
+
 def test_comparison_detects_a_different_filter(verified):
     """The comparison above is not vacuous: another margin on the vector side shows up."""
     vf, cert = verified("dubins3d-avoid")

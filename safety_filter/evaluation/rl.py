@@ -18,7 +18,8 @@ import numpy as np
 
 from safety_filter.evaluation.episodes import episode_succeeded
 
-__all__ = ["AgentInterrupted", "EpisodeCostRecorder", "SafeRLReport", "train_agent"]
+__all__ = ["AgentInterrupted", "EpisodeCostRecorder", "SafeRLReport", "planned_timesteps",
+           "train_agent"]
 
 EPISODE_FIELDS = ("episode", "return", "cost", "length", "interventions", "success",
                   "start_certified")
@@ -85,6 +86,9 @@ class SafeRLReport:
     interrupted: bool = False
     n_envs: int = 1
     safety: dict = field(default_factory=dict)
+    #: the environment steps SB3 ran (whole rollouts: ``timesteps`` rounded up, see
+    #: :func:`planned_timesteps`; fewer when interrupted)
+    steps_run: int | None = None
 
     def write_episodes_csv(self, path: str | os.PathLike) -> Path:
         """One row per training episode (:data:`EPISODE_FIELDS`)."""
@@ -143,13 +147,46 @@ class _OverridePenalty(gym.Wrapper):
 
 REPLAY_ACTIONS = ("agent", "applied")
 
+#: SB3's PPO rollout per update on one env (its default ``n_steps``)
+_PPO_ROLLOUT = 2048
+
+
+def _ppo_n_steps(n_envs: int) -> int:
+    """PPO's ``n_steps`` per row: SB3's 2048 steps per update spread over ``n_envs`` rows."""
+    return _PPO_ROLLOUT if n_envs == 1 else max(_PPO_ROLLOUT // n_envs, 8)
+
+
+def planned_timesteps(algo: str, timesteps: int, n_envs: int = 1,
+                      algo_kwargs: dict | None = None) -> tuple[int | None, int | None]:
+    """``(steps, unit)``: the environment steps SB3 runs for ``train_agent(..., timesteps)``
+    and the unit it rounds ``timesteps`` up to a multiple of.
+
+    SB3 learns in whole collection rounds: PPO collects ``n_steps`` steps on each of the
+    ``n_envs`` rows before every update (unit ``n_steps * n_envs``), SAC ``train_freq`` steps on
+    each row (unit ``train_freq * n_envs``, 1 step by default), and stops at the first round that
+    reaches ``timesteps``. ``(None, None)`` when the unit is not a step count (``train_freq`` in
+    episodes).
+    """
+    kwargs = algo_kwargs or {}
+    if algo == "PPO":
+        unit = int(kwargs.get("n_steps", _ppo_n_steps(n_envs))) * n_envs
+    else:
+        freq = kwargs.get("train_freq", 1)
+        if isinstance(freq, (tuple, list)):
+            if len(freq) != 2 or str(freq[1]) != "step":
+                return None, None
+            freq = freq[0]
+        unit = int(freq) * n_envs
+    return -(-int(timesteps) // unit) * unit, unit
+
 
 def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: int = 0,
-                value_function=None, certificate=None, margin: float = 0.02,
+                value_function=None, certificate=None, margin: float | None = None,
                 device: str = "cpu", tensorboard_log: str | None = None,
                 progress_bar: bool | None = None, n_envs: int = 1, replay_action: str = "agent",
                 override_penalty: float = 0.0, algo_kwargs: dict | None = None,
-                callback: Any = None, **filter_kwargs: Any) -> SafeRLReport:
+                callback: Any = None, tb_log_name: str | None = None,
+                **filter_kwargs: Any) -> SafeRLReport:
     """Train an SB3 agent on ``env_id``; with ``value_function`` and ``certificate`` behind the
     safety filter. Returns the trained model and every episode's return, cost and interventions
     during training.
@@ -158,8 +195,10 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
     :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` when filtered. ``n_envs > 1``: the native
     batched env as an SB3 VecEnv (:class:`~safety_filter.integrations.sb3.NativeVecEnv`, rows seeded
     ``seed + i``) with the batched filter core; PPO then collects ``max(2048 // n_envs, 8)``
-    steps per row and update (SB3's 2048 steps per update, as on one env). ``filter_kwargs``
-    (``band``, ``mode``, and the core's further options) go to the filter unchanged. Every run logs
+    steps per row and update (SB3's 2048 steps per update, as on one env). ``margin`` (default
+    None: the derived margin) and ``filter_kwargs`` (``band``, ``mode``, ``trust``, and the
+    core's further options) go to the filter unchanged, with the core's defaults (the same on
+    both paths and at every other entry point). Every run logs
     :class:`~safety_filter.integrations.sb3.SafetyStatsCallback`'s figures to SB3's logger (its final figures
     are ``report.safety``). ``replay_action``: what an off-policy learner (SAC) stores, the agent's
     proposal (``"agent"``, SB3's default) or the action the env executed (``"applied"``,
@@ -169,7 +208,10 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
     ``algo_kwargs``: further keyword arguments of the SB3 algorithm (``train_freq``,
     ``gradient_steps``, ``n_steps``, ...; they override the defaults above). ``callback``: an SB3
     callback (or a list of them) run beside the safety callback.
-    ``tensorboard_log``: SB3's TensorBoard directory (needs ``tensorboard``). A
+    ``tensorboard_log``: SB3's TensorBoard directory (needs ``tensorboard``); the run is named
+    ``tb_log_name`` (default ``"filtered"`` or ``"unfiltered"``, SB3 appends ``_1``, ``_2``, ...).
+    SB3 runs whole rollouts, so ``timesteps`` is rounded up (:func:`planned_timesteps`;
+    ``report.steps_run`` is what ran). A
     ``KeyboardInterrupt`` (SIGINT, or SIGTERM where the caller maps it so) raises
     :class:`AgentInterrupted` carrying the partial report."""
     try:
@@ -229,7 +271,7 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
                              "keeps no replay buffer")
         kwargs.update(replay_buffer_class=AppliedActionReplayBuffer)
     if algo == "PPO" and n_envs > 1:  # SB3's rollout of 2048 steps, spread over the rows
-        kwargs.update(n_steps=max(2048 // n_envs, 8))
+        kwargs.update(n_steps=_ppo_n_steps(n_envs))
     kwargs.update(algo_kwargs or {})
     model = getattr(sb3, algo)("MlpPolicy", env, seed=seed, device=device, verbose=0,
                                tensorboard_log=tensorboard_log, **kwargs)
@@ -244,10 +286,12 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
                   "episode_failures": stats.failures}
         return SafeRLReport(env_id, algo, int(timesteps), filtered, seed,
                             time.perf_counter() - t0, list(episodes()), model,
-                            interrupted=interrupted, n_envs=n_envs, safety=safety)
+                            interrupted=interrupted, n_envs=n_envs, safety=safety,
+                            steps_run=int(model.num_timesteps))
 
     try:
         model.learn(total_timesteps=int(timesteps), progress_bar=bar,
+                    tb_log_name=tb_log_name or ("filtered" if filtered else "unfiltered"),
                     callback=[stats, *extra] if extra else stats)
     except KeyboardInterrupt:
         raise AgentInterrupted(report(True)) from None

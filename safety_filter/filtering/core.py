@@ -40,6 +40,15 @@ after clipping) and the env's step ``dt``:
 ``delta`` is the certificate's level, or the band-specific level when the certificate (or the
 ``band`` given) carries one, as the single-env wrapper chooses it.
 
+Defaults, the same at every entry point (:class:`SafetyFilter`, :meth:`SafetyFilter.for_env`,
+the single and vector wrappers, :func:`~safety_filter.integrations.sb3.filtered_vec_env`,
+``train_agent``, ``hjr demo`` and ``hjr rl``): ``margin=None`` (derived,
+:meth:`SafetyFilter.default_margin`), ``mode="switch"``, ``band=None`` (the certificate's band,
+else its shipped band file), ``plan_check=0``, smooth mode's ``hold=SMOOTH_HOLD`` and
+``anticipate=SMOOTH_ANTICIPATE``, barrier mode's ``gamma=DEFAULT_GAMMA_DT / dt``,
+``margin_samples=MARGIN_SAMPLES``, ``margin_seed=0``, ``trust="default"``
+(:mod:`safety_filter.trust.policy`).
+
 Numerics follow the single-env wrapper: the look-ahead runs in the dtype of ``states`` (pass
 float64 to match the env's Python floats), the value network sees ``float32`` states and times,
 actions are ``float32`` (the action space's dtype) and the action map runs in float64. The one
@@ -66,9 +75,15 @@ from hj_envs.system import ControlAffineSystem
 from hj_envs.value import ValueFunction
 from safety_filter.filtering.barrier import DEFAULT_GAMMA_DT, BarrierMode
 from safety_filter.filtering.info import FilterInfo
-from safety_filter.filtering.levels import delta_from_certificate, filter_levels, require_env_system
+from safety_filter.filtering.levels import (
+    delta_from_certificate,
+    derived_margin,
+    filter_levels,
+    require_env_system,
+)
 from safety_filter.filtering.plans import PLAN_EXPIRY_RTOL, PlanChecks
 from safety_filter.filtering.smooth import SMOOTH_ANTICIPATE, SMOOTH_HOLD, SmoothMode
+from safety_filter.trust.policy import resolve_trust
 
 __all__ = ["DEFAULT_GAMMA_DT", "FilterInfo", "MARGIN_SAMPLES", "MODES", "SafetyFilter",
            "delta_from_certificate", "filter_levels", "require_env_system"]
@@ -162,6 +177,10 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
             backup plan as it starts, for this many plan horizons, and rescue the rows whose plan
             fails (:meth:`check_plans`).
         margin_samples, margin_seed: the derived margin's sample count and seed.
+        trust: ``"default"``, ``"strict"`` or ``"none"``: the trust policy on the certificate's
+            and band file's signatures (:mod:`safety_filter.trust.policy`).
+
+    Defaults: the same at every entry point (module docstring).
     """
 
     def __init__(self, value_function: ValueFunction, certificate: Any,
@@ -169,9 +188,11 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
                  integrator: str = "rk4", substeps: int = 1, band: Any = None,
                  gamma: float | None = None, hold: int | None = None,
                  anticipate: int | None = None, plan_check: int = 0,
-                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0):
+                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0,
+                 trust: Any = "default"):
         _check_options(mode, margin, integrator, substeps, dt, gamma, hold, anticipate,
                        plan_check)
+        self.trust = resolve_trust(trust)
         self.value_function = value_function
         self.system: ControlAffineSystem = value_function.system
         if plan_check and self.system.mode != "avoid":
@@ -182,7 +203,7 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
             raise ValueError(f"mode={mode!r} needs a box control set, {self.system.name} has "
                              f"{type(self.system.control_set).__name__}")
         self.delta, self.certified_delta, self.band_delta = filter_levels(
-            value_function, certificate, band)
+            value_function, certificate, band, self.trust)
         self.mode = mode
         self.dt, self.substeps, self.integrator = float(dt), int(substeps), integrator
         self.hold = (None if mode != "smooth" else int(hold) if hold is not None
@@ -204,28 +225,23 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
             self.margin, self.margin_source = float(margin), "explicit"
 
     def default_margin(self, samples: int = MARGIN_SAMPLES, seed: int = 0) -> float:
-        """The derived margin: :func:`safety_filter.verification.band.step_value_change` of this filter's
-        value
-        function over one step of this filter's env (its ``dt``, integrator and substeps), on
-        ``samples`` states of ``{V(x, T) > delta}`` (reach ``<``) at the filter level ``delta``."""
-        from types import SimpleNamespace  # noqa: PLC0415
+        """The derived margin: :func:`safety_filter.verification.band.step_value_change` of this
+        filter's value function over one step of this filter's env (its ``dt``, integrator and
+        substeps), on ``samples`` states of ``{V(x, T) > delta}`` (reach ``<``) at the filter
+        level ``delta``: ``max_i max_u (V(x_i, T) - V(Phi(x_i, u), T))`` (reach: the rise).
 
-        from safety_filter.verification.band import step_value_change  # noqa: PLC0415
-
-        if samples < 1:
-            raise ValueError(f"margin_samples must be >= 1, got {samples}")
-        env = SimpleNamespace(unwrapped=SimpleNamespace(
-            system=self.system, task=SimpleNamespace(dt=self.dt), substeps=self.substeps,
-            integrator=self.integrator))
-        with torch.no_grad():
-            return float(step_value_change(self.value_function, env, self.delta, samples, seed))
+        Computed once per filter, at construction, and remembered across filters
+        (:func:`~safety_filter.filtering.levels.derived_margin`)."""
+        return derived_margin(self.value_function, self.delta, self.dt, self.integrator,
+                              self.substeps, samples, seed)
 
     @classmethod
     def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
                 margin: float | None = None, mode: str = "switch", band: Any = None, *,
                 gamma: float | None = None, hold: int | None = None,
                 anticipate: int | None = None, plan_check: int = 0,
-                margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0) -> SafetyFilter:
+                margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0,
+                trust: Any = "default") -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
         base = env.unwrapped
@@ -237,7 +253,7 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
                    hold=hold, anticipate=anticipate, plan_check=plan_check,
-                   margin_samples=margin_samples, margin_seed=margin_seed)
+                   margin_samples=margin_samples, margin_seed=margin_seed, trust=trust)
 
     # ------------------------------------------------------------------ pieces
     def control_of(self, actions: torch.Tensor) -> torch.Tensor:

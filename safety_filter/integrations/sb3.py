@@ -128,7 +128,8 @@ class NativeVecEnv(VecEnv):
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> np.ndarray:
         """Reset every row (with the seeds SB3's ``seed()`` set, else the constructor's on the first
-        reset); returns ``obs [N, n]`` float32."""
+        reset; from the states SB3's ``set_options`` gave, ``{"state": x_i}`` for every row, when it
+        was called since the last reset); returns ``obs [N, n]`` float32."""
         seeds = self._seeds
         if any(s is None for s in seeds):
             seed = None
@@ -136,7 +137,16 @@ class NativeVecEnv(VecEnv):
             seed = int(seeds[0])
         else:
             seed = [int(s) for s in seeds]
-        obs, _ = self.venv.reset(seed=seed)
+        given = [(o or {}).get("state") for o in getattr(self, "_options", None) or []]
+        options = None
+        if any(x is not None for x in given):
+            if len(given) != self.num_envs or any(x is None for x in given):
+                raise ValueError("set_options: give every row a 'state' (the batched env resets "
+                                 "all rows at once)")
+            options = {"state": np.stack([np.asarray(x, dtype=np.float64) for x in given])}
+        obs, _ = self.venv.reset(seed=seed, options=options)
+        if hasattr(self, "_options"):
+            self._reset_options()
         self._start_certified = self._classify(np.asarray(obs))
         self._reset_seeds()
         self.plan_elapsed.fill_(float("nan"))
@@ -291,11 +301,14 @@ class NativeVecEnv(VecEnv):
 
 
 def filtered_vec_env(env_id: str, n_envs: int, value_function: ValueFunction, certificate: Any,
-                     margin: float = 0.0, seed: int | None = None, override_penalty: float = 0.0,
-                     make_kwargs: dict | None = None, **filter_kwargs: Any) -> NativeVecEnv:
+                     margin: float | None = None, seed: int | None = None,
+                     override_penalty: float = 0.0, make_kwargs: dict | None = None,
+                     **filter_kwargs: Any) -> NativeVecEnv:
     """``NativeVecEnv(env_id, n_envs, seed, filter=SafetyFilter.for_env(env, value_function,
-    certificate, margin, **filter_kwargs))``: ``filter_kwargs`` (``mode``, ``band``, and whatever
-    options the core grows) go to :meth:`SafetyFilter.for_env` unchanged."""
+    certificate, margin, **filter_kwargs))``: ``filter_kwargs`` (``mode``, ``band``, ``trust``,
+    and whatever options the core grows) go to :meth:`SafetyFilter.for_env` unchanged, with the
+    core's defaults (``margin=None``: the derived margin), the same as every other entry
+    point's."""
     venv = gym.make_vec(env_id, num_envs=int(n_envs), vectorization_mode="vector_entry_point",
                         **(make_kwargs or {}))
     core = SafetyFilter.for_env(venv, value_function, certificate, margin, **filter_kwargs)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from hj_envs.value import ValueFunction
-from safety_filter.filtering.core import SafetyFilter
+from safety_filter.filtering.core import MARGIN_SAMPLES, SafetyFilter
 from safety_filter.filtering.info import FilterInfo
 
 __all__ = ["VectorSafetyFilterWrapper", "run_first_episodes", "vector_pursuit_policy"]
@@ -57,8 +57,9 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         value_function, certificate, band: as for
             :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper`; a certificate of another model
             is refused.
-        margin, mode, gamma, hold, anticipate, plan_check: see
-            :class:`~safety_filter.filtering.core.SafetyFilter`
+        margin, mode, gamma, hold, anticipate, plan_check, margin_samples, margin_seed, trust:
+            see :class:`~safety_filter.filtering.core.SafetyFilter` (the same defaults as the
+            single wrapper's and every other entry point's)
             (``margin=None``, the default, derives the margin from the system and the env's
             step; ``self.margin_source`` says where it came from; ``mode="smooth"`` replaces
             the backup by the smallest passing correction where one exists, ``hold`` its agent
@@ -89,12 +90,15 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
     def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
                  margin: float | None = None, band: Any = None, mode: str = "switch", *,
                  gamma: float | None = None, hold: int | None = None,
-                 anticipate: int | None = None, plan_check: int = 0):
+                 anticipate: int | None = None, plan_check: int = 0,
+                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0,
+                 trust: Any = "default"):
         base = _check_vector_env(env)
         super().__init__(env)
         self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
                                            gamma=gamma, hold=hold, anticipate=anticipate,
-                                           plan_check=plan_check)
+                                           plan_check=plan_check, margin_samples=margin_samples,
+                                           margin_seed=margin_seed, trust=trust)
         self.margin_source = self.filter.margin_source
         self.value_function = value_function
         self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta

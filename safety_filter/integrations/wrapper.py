@@ -62,8 +62,10 @@ class SafetyFilterWrapper(gym.Wrapper):
         value_function: anything meeting the value-function contract, for ``env``'s system.
         certificate: the verified level (see :func:`delta_from_certificate`).
         margin: how far inside the certified level the look-ahead state must stay for the agent's
-            action to pass (value units; default 0; None: the core's derived margin,
-            :meth:`~safety_filter.filtering.core.SafetyFilter.default_margin`).
+            action to pass (value units ``>= 0``; default None: the core's derived margin, the
+            largest one-step value change,
+            :meth:`~safety_filter.filtering.core.SafetyFilter.default_margin`, computed once per
+            wrapper; ``self.margin_source`` says which).
         band: a band certificate (:mod:`safety_filter.verification.band`: a band dict or a band file), or
             None to use the certificate's own ``band`` field when it has one, else the shipped
             band file bound to it (a shipped model's certificate;
@@ -74,8 +76,10 @@ class SafetyFilterWrapper(gym.Wrapper):
             band that showed at most ``k`` failures in ``N_b`` samples.
         filter_kwargs: further options of the core,
             :meth:`SafetyFilter.for_env <safety_filter.filtering.core.SafetyFilter.for_env>` (``mode``,
-            ``hold``, ``anticipate``, ``gamma``, ``margin_samples``, ...), passed through
-            unchanged.
+            ``hold``, ``anticipate``, ``gamma``, ``plan_check``, ``margin_samples``,
+            ``margin_seed``, ``trust``: the trust policy on the certificate's and band file's
+            signatures, :mod:`safety_filter.trust.policy`), passed through unchanged; their
+            defaults are the core's, the same as every other entry point's.
 
         float_path: in ``"switch"`` mode, run the look-ahead on Python floats (the env's own
             integrator) instead of the core's tensors: the same decisions, values and actions
@@ -106,7 +110,7 @@ class SafetyFilterWrapper(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, value_function: ValueFunction, certificate: Any,
-                 margin: float | None = 0.0, band: Any = None, float_path: bool = True,
+                 margin: float | None = None, band: Any = None, float_path: bool = True,
                  **filter_kwargs: Any):
         super().__init__(env)
         base = env.unwrapped
@@ -119,7 +123,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         self.value_function = value_function
         self.delta, self.certified_delta, self.band_delta = (
             core.delta, core.certified_delta, core.band_delta)
-        self.margin = core.margin
+        self.margin, self.margin_source = core.margin, core.margin_source
         self.system = base.system
         self.interventions = 0
         self.steps = 0

@@ -16,7 +16,10 @@ A certificate holds everything a ``VerificationResult`` holds, plus
   name;
 * ``signature`` (optional): an Ed25519 signature of the digest (:mod:`safety_filter.trust.signing`); a
   load with ``public_key=`` requires it. The digest catches edits; only the signature catches an
-  edit whose author also recomputed the digest.
+  edit whose author also recomputed the digest. The functions here check the format, the seal, the
+  binding and an explicit key only; what an unsigned record is worth where a filter uses it is
+  the trust policy's (:mod:`safety_filter.trust.policy`: applied by ``load_certificate``,
+  ``load_verified``, ``load_band`` and every filter entry point).
 
 Non-finite floats (``delta = -inf`` when no failure was ever found) are stored as the strings
 ``"inf"`` / ``"-inf"``. Files are written atomically (temporary file, then ``os.replace``) and read

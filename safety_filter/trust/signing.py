@@ -7,9 +7,11 @@ the certificate's ``signature`` block is ``{"algorithm": "ed25519", "key_id", "v
 ``key_id`` the first 16 hex digits of the sha256 of the raw public key and ``value`` base64.
 
 The project's public key ships with the package (:data:`PROJECT_PUBLIC_KEY`) and verifies the
-shipped certificates; its private key is never in the repository (``hjr keygen`` makes a pair,
-``hjr verify --sign KEY`` and ``hjr sign CERT --key KEY`` use one). Keys are PEM files (PKCS#8
-private, SubjectPublicKeyInfo public). Needs the ``cryptography`` package.
+shipped certificates and band files; its private key is never in the repository (``hjr keygen``
+makes a pair, ``hjr verify --sign KEY`` and ``hjr sign CERT --key KEY`` use one; band files are
+signed the same way, ``hjr sign NAME.band.json --key KEY``). Which keys are trusted, and what an
+unsigned record is worth, is the trust policy's (:mod:`safety_filter.trust.policy`). Keys are PEM
+files (PKCS#8 private, SubjectPublicKeyInfo public). Needs the ``cryptography`` package.
 """
 
 from __future__ import annotations

@@ -31,7 +31,10 @@ episodes.
 
 Shipped certificates are sealed and signed, so a band for them is a separate file
 ``<name>.band.json`` beside the certificate, bound to the weights, the system and the
-certificate's digest and ``delta`` (:func:`write_band`, :func:`load_band`).
+certificate's digest and ``delta`` (:func:`write_band`, :func:`load_band`; the record format is
+:mod:`safety_filter.trust.bands`). Band files are sealed and signed like certificates and read
+under the same trust policy (:mod:`safety_filter.trust.policy`): a band file bound to a shipped
+model's weights, or in the shipped directory, must carry a trusted signature.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from typing import Any
 
 import torch
 
+from safety_filter.trust.bands import BAND_SCHEMA, BAND_SCHEMA_VERSION, check_band_record, read_band
 from safety_filter.verification.algorithm import TestContext, run_paper
 from safety_filter.verification.executors import resolve_executor
 from safety_filter.verification.rollout import RolloutConfig
@@ -59,12 +63,9 @@ from safety_filter.verification.scenario import (
     run_confidence,
 )
 
-__all__ = ["BAND_SCHEMA", "attach_band", "band_path", "band_width", "certify_band", "env_for",
-           "filter_level", "load_band", "shipped_band", "shipped_band_for", "step_value_change",
-           "write_band"]
-
-BAND_SCHEMA = "hjr-band-certificate"
-BAND_SCHEMA_VERSION = 1
+__all__ = ["BAND_SCHEMA", "BAND_SCHEMA_VERSION", "attach_band", "band_path", "band_width",
+           "certify_band", "env_for", "filter_level", "load_band", "shipped_band",
+           "shipped_band_for", "step_value_change", "write_band"]
 #: spawn-key tag of band tests (verification: (iteration, shard) and (100, test, shard))
 BAND_KEY = 300
 
@@ -224,25 +225,27 @@ def band_statement(band: Mapping, mode: str) -> str:
                 f"with probability at least 1 - {2 * b:g}.")
 
 
-def filter_level(certificate: Any, band: Any = None) -> float | None:
+def filter_level(certificate: Any, band: Any = None, trust: Any = "default") -> float | None:
     """The band-specific level the filter should switch at, or None (use delta-hat).
 
-    ``band``: a band dict, a band file (:func:`load_band`), or None to take the certificate's own
-    ``band`` field (a :class:`VerificationResult` or certificate dict) when it has one, else the
-    shipped band file bound to the certificate (:func:`shipped_band_for`: a shipped model's
-    certificate, e.g. from ``load_verified``, switches at its band's level by default)."""
+    ``band``: a band dict (the band certificate itself, the caller's own), a band record or band
+    file (checked: seal and the trust policy ``trust``, :func:`load_band`), or None to take the
+    certificate's own ``band`` field (a :class:`VerificationResult` or certificate dict) when it
+    has one, else the shipped band file bound to the certificate (:func:`shipped_band_for`: a
+    shipped model's certificate, e.g. from ``load_verified``, switches at its band's level by
+    default)."""
     if band is None:
         if isinstance(certificate, (str, os.PathLike)):
             certificate = json.loads(Path(certificate).read_text())
         band = (certificate.get("band") if isinstance(certificate, Mapping)
                 else getattr(certificate, "band", None))
         if not band and isinstance(certificate, Mapping):
-            shipped = shipped_band_for(certificate)
+            shipped = shipped_band_for(certificate, trust)
             band = shipped["band"] if shipped else None
     elif isinstance(band, (str, os.PathLike)):
-        band = load_band(band)["band"]
+        band = load_band(band, trust=trust)["band"]
     elif isinstance(band, Mapping) and band.get("schema") == BAND_SCHEMA:
-        band = band["band"]
+        band = check_band_record(band, "band record", trust=trust)["band"]
     if not band:
         return None
     return float(band["filter_delta"])
@@ -255,67 +258,57 @@ def band_path(certificate_path: str | os.PathLike) -> Path:
     return p.with_name(p.stem + ".band.json")
 
 
-def shipped_band(name: str, certificate: Mapping | None = None, vf=None) -> dict | None:
-    """The band file of a shipped verified model (checked; against ``certificate`` and ``vf``
-    when given, e.g. from ``load_verified(name)``), or None when there is none."""
-    from safety_filter.trust.shipped import certificate_path  # noqa: PLC0415
+def shipped_band(name: str, certificate: Mapping | None = None, vf=None,
+                 trust: Any = "default") -> dict | None:
+    """The band file of a shipped verified model (checked, signature included; against
+    ``certificate`` and ``vf`` when given, e.g. from ``load_verified(name)``), or None when there
+    is none."""
+    from safety_filter.trust.registry import certificate_path  # noqa: PLC0415
 
     p = band_path(certificate_path(name))
-    return load_band(p, certificate, vf) if p.is_file() else None
+    return load_band(p, certificate, vf, trust) if p.is_file() else None
 
 
-def shipped_band_for(certificate: Mapping) -> dict | None:
+def shipped_band_for(certificate: Mapping, trust: Any = "default") -> dict | None:
     """The shipped band file bound to ``certificate`` (a certificate dict: the band file whose
-    ``certificate_digest`` is its integrity digest, checked by :func:`load_band`), or None."""
-    from safety_filter.trust.shipped import CERTIFICATE_DIR  # noqa: PLC0415
+    ``certificate_digest`` is its integrity digest, checked by :func:`load_band` under the trust
+    policy ``trust``: a shipped band file must carry a trusted signature), or None."""
+    from safety_filter.trust import registry  # noqa: PLC0415
 
     digest = (certificate.get("integrity") or {}).get("digest")
     if not digest:
         return None
-    for path in sorted(Path(CERTIFICATE_DIR).glob("*.band.json")):
+    for path in sorted(Path(registry.CERTIFICATE_DIR).glob("*.band.json")):
         try:
             raw = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
         if isinstance(raw, dict) and raw.get("certificate_digest") == digest:
-            return load_band(path, certificate)
+            return load_band(path, certificate, trust=trust)
     return None
 
 
-def write_band(path: str | os.PathLike, certificate: Mapping, band: Mapping) -> dict:
+def write_band(path: str | os.PathLike, certificate: Mapping, band: Mapping,
+               private_key: Any = None) -> dict:
     """Write a sealed band file bound to ``certificate`` (a checked certificate dict): its
-    ``value_function``, ``system``, ``delta`` and integrity digest. Returns the record."""
+    ``value_function``, ``system``, ``delta`` and integrity digest
+    (:func:`safety_filter.trust.bands.band_record`), signed with ``private_key`` (PEM path, PEM
+    text or key object) when given. Returns the record."""
+    from safety_filter.trust.bands import band_record  # noqa: PLC0415
     from safety_filter.trust.certificate import seal, write_json_atomic  # noqa: PLC0415
 
-    rec = {"schema": BAND_SCHEMA, "schema_version": BAND_SCHEMA_VERSION,
-           "certificate_digest": certificate["integrity"]["digest"],
-           "value_function": certificate["value_function"], "system": certificate["system"],
-           "delta": certificate["delta"], "band": dict(band)}
-    sealed = seal(rec)
+    sealed = seal(band_record(certificate, band), private_key)
     write_json_atomic(path, sealed)
     return sealed
 
 
-def load_band(path: str | os.PathLike, certificate: Mapping | None = None, vf=None) -> dict:
-    """Read a band file; check its schema and seal and, when given, its binding to
-    ``certificate`` (digest and delta) and to ``vf``. ``ValueError`` naming the problem."""
-    from safety_filter.trust.certificate import check_binding, check_integrity, decode  # noqa: PLC0415
-
-    raw = json.loads(Path(path).read_text())
-    if not isinstance(raw, dict) or raw.get("schema") != BAND_SCHEMA:
-        raise ValueError(f"{path}: not a {BAND_SCHEMA} file")
-    if raw.get("schema_version") != BAND_SCHEMA_VERSION:
-        raise ValueError(f"{path}: band schema version {raw.get('schema_version')!r}")
-    check_integrity(raw, str(path))
-    if certificate is not None:
-        if raw["certificate_digest"] != certificate["integrity"]["digest"]:
-            raise ValueError(f"{path}: band file belongs to another certificate")
-        if float(decode(raw["delta"])) != float(decode(certificate["delta"])):
-            raise ValueError(f"{path}: band file is for delta {raw['delta']}, the certificate's "
-                             f"is {certificate['delta']}")
-    if vf is not None:
-        check_binding(raw, vf)
-    return decode(raw)
+def load_band(path: str | os.PathLike, certificate: Mapping | None = None, vf=None,
+              trust: Any = "default", public_key: Any = None) -> dict:
+    """Read a band file; check its schema, seal and signature (the trust policy ``trust``,
+    :mod:`safety_filter.trust.policy`, or exactly ``public_key`` when given) and, when given, its
+    binding to ``certificate`` (digest and delta) and to ``vf``
+    (:func:`safety_filter.trust.bands.read_band`). ``ValueError`` naming the problem."""
+    return read_band(path, certificate, vf, trust, public_key)
 
 
 def env_for(system):

@@ -107,6 +107,41 @@ class VerificationResult:
         return f" (its bounds on {', '.join(system.state_names[i] for i in system.exit_dims)})"
 
     @property
+    def adversary(self) -> dict | None:
+        """The disturbance the rollouts played, for a system with a disturbance input (None
+        without one): the family's members and settings
+        (:meth:`~safety_filter.verification.rollout.RolloutConfig.adversary`), as a certificate
+        records it. A state counts as failing if it fails against any member."""
+        try:
+            from hj_envs.systems import system_from_spec  # noqa: PLC0415
+
+            system = system_from_spec(self.system_spec)
+        except (ValueError, KeyError, TypeError):
+            return None
+        if system.disturbance_set is None:
+            return None
+        from safety_filter.verification.rollout import RolloutConfig  # noqa: PLC0415
+
+        return RolloutConfig.from_record(dict(self.rollout)).adversary()
+
+    def _adversary_note(self) -> str:
+        """The disturbance clause of the guarantee (empty without a disturbance input)."""
+        adv = self.adversary
+        if adv is None:
+            return ""
+        parts = ["the disturbance's best response to the learned value"]
+        if "random" in adv:
+            r = adv["random"]
+            parts.append(f"{r['signals']} random bang-bang signals (period {r['period']:g} s)")
+        if "falsifier" in adv:
+            f = adv["falsifier"]
+            parts.append(f"a cross-entropy falsifier ({f['iterations']} iterations of "
+                         f"{f['samples']} sequences of {f['pieces']} pieces per state)")
+        seed = f" (seed {adv['seed']})" if len(parts) > 1 else ""
+        return (f", against every member of the adversary family: {'; '.join(parts)}{seed}; "
+                "this is not a worst case over all disturbance signals")
+
+    @property
     def guarantee(self) -> str:
         """The statement this result supports, in words."""
         T = self.horizon
@@ -133,7 +168,8 @@ class VerificationResult:
                 f"With probability at least 1 - {self.beta:g} over the verification samples, at "
                 f"most a fraction {self.epsilon:g} (by volume) of the recovered "
                 f"{'safe' if self.mode == 'avoid' else 'reach'} set {rec} {bad} under the "
-                f"value-induced policy ({rollout_s}); the states inside it that truly lie "
+                f"value-induced policy ({rollout_s}){self._adversary_note()}; the states inside "
+                f"it that truly lie "
                 f"{'in the backward reachable tube' if self.mode == 'avoid' else 'outside the reach set'}"
                 f" are among those. {self._basis(kk)}{self._band_note()}{dt_note}")
         if self.status == "empty":
@@ -237,6 +273,9 @@ def result_to_dict(result, private_key: Any = None) -> dict:
          "certified": result.certified, "guarantee": result.guarantee}
     for f in FIELDS:
         d[f] = getattr(result, f)
+    adversary = result.adversary
+    if adversary is not None:  # derived from the rollout record; sealed with the rest
+        d["adversary"] = adversary
     return seal(d, private_key)
 
 
@@ -247,17 +286,26 @@ def write_certificate(result, path: str | os.PathLike | None = None, private_key
     return write_json_atomic(path, result_to_dict(result, private_key))
 
 
-def load_certificate(path: str | os.PathLike, vf=None, public_key: Any = None):
+def load_certificate(path: str | os.PathLike, vf=None, public_key: Any = None,
+                     trust: Any = "default"):
     """Read a certificate; with ``vf``, check that it is bound to ``vf`` and its system; with
     ``public_key`` (PEM path, PEM text, key object, or ``"project"`` for the shipped key), that it
-    is signed by that key.
+    is signed by that key; without, the trust policy ``trust`` (:mod:`safety_filter.trust.policy`:
+    ``"default"`` refuses a certificate that claims to be a shipped model without a trusted
+    signature and warns once about other unsigned ones, ``"strict"`` requires a trusted
+    signature, ``"none"`` looks at no signature).
 
     Returns a :class:`~safety_filter.verification.verify.VerificationResult`. Raises ``ValueError`` for a file
     that is not a certificate, has another schema version, misses fields, was edited after it was
     issued (naming the field), or (with ``vf``) a fingerprint or system mismatch, or (with
-    ``public_key``) a missing or invalid signature.
+    ``public_key``) a missing or invalid signature, or one the trust policy refuses.
     """
-    return record_to_result(read_certificate(path, vf, public_key), str(path))
+    from safety_filter.trust.registry import check_trust  # noqa: PLC0415
+
+    record = read_certificate(path, vf, public_key)
+    if public_key is None:
+        check_trust(record, str(path), trust, path)
+    return record_to_result(record, str(path))
 
 
 def record_to_result(raw: Mapping, where: str = "certificate"):

@@ -47,11 +47,12 @@ finds is real, but a state it passes is only safe against that one learned adver
 * (c) ``"falsifier"``: per state, a cross-entropy search over bang-bang sequences of
   ``falsifier_pieces`` equal pieces of the horizon. Each piece and disturbance axis picks the
   upper corner with probability ``q`` (initially 1/2); each of ``I`` iterations draws
-  ``falsifier_samples`` sequences per state, rolls them all out to the end (``full``) for the
-  margin ``J``, and moves ``q`` towards the ``falsifier_elite`` sequences that drive the margin
-  furthest towards failure (avoid: lowest ``J``; reach: highest), ``q <- 0.7 q_elite + 0.3 q``
-  clipped to ``[0.05, 0.95]``. Its randomness comes from a generator seeded by
-  ``(adversary_seed, chunk)``, independent of the state sample.
+  ``falsifier_samples`` sequences per state, rolls them out (with the shortcuts: a sequence stops
+  once its outcome is decided) scoring each by the smallest ``l`` it reached, and moves ``q``
+  towards the ``falsifier_elite`` sequences that came closest to failing (avoid: lowest score;
+  reach: highest), ``q <- 0.7 q_elite + 0.3 q`` clipped to ``[0.05, 0.95]`` (with ``full`` every
+  sequence runs to the end and the score is its exact ``J``). Its randomness comes from a
+  generator seeded by ``(adversary_seed, chunk)``, independent of the state sample.
 
 States that already failed against an earlier member are not rolled out again (with ``full``
 every member runs on every state and ``cost`` is the minimum, avoid, or maximum, reach, over the
@@ -237,9 +238,12 @@ def _policy_step(vf, system, x: torch.Tensor, tau: float, dt: float, method: str
     return step_tensor(system, x, u, dt, method, d)
 
 
-def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool, disturbance=None):
+def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool, disturbance=None,
+                   running_min: torch.Tensor | None = None):
     """Roll one chunk out; ``disturbance(k, idx) -> [len(idx), k]`` (the rows' indices in ``x0``)
-    replaces the best response when given."""
+    replaces the best response when given. ``running_min`` (``[B]``, filled with ``+inf`` by the
+    caller) receives ``min l`` over the steps each row was simulated for (with shortcuts, a row
+    stops once its outcome is decided: an upper bound on ``J``, the falsifier's score)."""
     system = vf.system
     horizon = system.horizon
     K = config.steps(horizon)
@@ -257,6 +261,8 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool, dist
     cost = None if shortcuts else l.clone()  # running minimum of l (no shortcuts)
     state_steps = 0
     for k in range(K + 1):
+        if running_min is not None:
+            running_min[idx] = torch.minimum(running_min[idx], l.to(running_min.dtype))
         time_left = horizon - k * dt
         if not shortcuts:
             if dead is not None and k > 0:  # left the domain outside the target: l = +inf on
@@ -331,10 +337,11 @@ def _fails(cost: torch.Tensor, avoid: bool) -> torch.Tensor:
     return cost <= 0 if avoid else cost > 0
 
 
-def _falsify(vf, x0: torch.Tensor, config: RolloutConfig, chunk: int
+def _falsify(vf, x0: torch.Tensor, config: RolloutConfig, chunk: int, full: bool = False
              ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """The cross-entropy falsifier (module docstring) on ``x0 [B, n]``: ``(failed [B], worst
-    margin [B], state-steps)``; the worst margin is the lowest ``J`` found (reach: highest)."""
+    score [B], state-steps)``; the score is the lowest ``min l`` a sequence reached before its
+    outcome was decided (reach: the highest), so for a failing state it is ``<= 0``."""
     system = vf.system
     avoid = system.mode == "avoid"
     b, k = x0.shape[0], system.disturbance_dim
@@ -359,12 +366,13 @@ def _falsify(vf, x0: torch.Tensor, config: RolloutConfig, chunk: int
         def dist(step: int, idx: torch.Tensor, seq=seq) -> torch.Tensor:
             return seq[idx, _piece(step, dt, period, p_n)]
 
-        _, cost, s, _ = _rollout_chunk(vf, xs, config, True, dist)
+        runmin = torch.full((xs.shape[0],), math.inf, dtype=xs.dtype, device=xs.device)
+        fl, exact, s, _ = _rollout_chunk(vf, xs, config, full, dist, None if full else runmin)
         steps += s
-        cost = cost.reshape(live.numel(), m)
+        cost = (exact if full else runmin).reshape(live.numel(), m)
         score = cost if avoid else -cost  # lower: closer to failing
         best = score.min(1).values
-        hit = (_fails(cost, avoid)).any(1)
+        hit = fl.reshape(live.numel(), m).any(1)
         lv = live.to(x0.device)
         worst[lv] = torch.minimum(worst[lv], best) if avoid else torch.maximum(worst[lv], -best)
         failed[lv[hit]] = True
@@ -403,7 +411,7 @@ def _family_chunk(vf, chunk: torch.Tensor, config: RolloutConfig, full: bool, in
         todo = torch.arange(chunk.shape[0], device=chunk.device) if full else \
             torch.nonzero(~f).flatten()
         if todo.numel():
-            ff, worst, sf = _falsify(vf, chunk[todo], config, index)
+            ff, worst, sf = _falsify(vf, chunk[todo], config, index, full)
             f[todo] |= ff
             if full:
                 c[todo] = torch.minimum(c[todo], worst) if avoid else torch.maximum(c[todo], worst)
