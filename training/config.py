@@ -163,6 +163,7 @@ PRESETS: dict[tuple[str, str], dict] = {
     ("dubins3d-reach", "cpu"): _DUBINS3D_CPU,
     # Air3D: the same 3-D box as the car ([-1, 1]^2 x [-pi, pi)), turn rates of 3 rad/s
     ("air3d", "cpu"): _DUBINS3D_CPU,
+    ("dubins3d-avoid-wind", "cpu"): _DUBINS3D_CPU,
     # The 9-D system uses _CPU as it is (the "*" entry). Rocket: l(x) spans about [-10, 130] over
     # the domain, so the network's output is scaled by 50 (V - l reaches tens of units).
     ("rocket-landing", "cpu"): {**_CPU, "output_scale": 50.0},

@@ -2,11 +2,17 @@
 
 from hj_envs.envs.core import ReachabilityEnv
 from hj_envs.envs.presets import ENV_DEFAULTS, ENV_PRESETS, build_preset
-from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, TargetReachTask, Task
+from hj_envs.envs.tasks import (
+    Air3DEvadeTask,
+    Dubins3DGoalTask,
+    MultiVehicleSwapTask,
+    TargetReachTask,
+    Task,
+)
 from hj_envs.envs.vector import ReachabilityVectorEnv
 
 __all__ = [
-    "ENV_PRESETS", "Dubins3DGoalTask", "MultiVehicleSwapTask", "ReachabilityEnv",
+    "ENV_PRESETS", "Air3DEvadeTask", "Dubins3DGoalTask", "MultiVehicleSwapTask", "ReachabilityEnv",
     "ReachabilityVectorEnv", "Task", "TargetReachTask", "build_preset", "register_envs",
 ]
 

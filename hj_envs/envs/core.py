@@ -26,7 +26,8 @@ OBS_MARGIN = 0.1
 OBS_FREE_MARGIN = 10.0
 
 
-def observation_space_for(system: ControlAffineSystem) -> gym.spaces.Box:
+def observation_space_for(system: ControlAffineSystem, task: Task | None = None
+                          ) -> gym.spaces.Box:
     low = np.array(system.domain_low, dtype=np.float64)
     high = np.array(system.domain_high, dtype=np.float64)
     exits = np.zeros(system.state_dim, dtype=bool)
@@ -36,6 +37,9 @@ def observation_space_for(system: ControlAffineSystem) -> gym.spaces.Box:
     periodic[list(system.periodic_dims)] = True
     low = np.where(periodic, low, low - margin)
     high = np.where(periodic, high, high + margin)
+    if task is not None:  # the task's features after the state
+        lo_x, hi_x = task.observation_extra_bounds()
+        low, high = np.concatenate([low, lo_x]), np.concatenate([high, hi_x])
     return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
 
@@ -132,7 +136,7 @@ class ReachabilityEnv(gym.Env):
         self._h = task.dt / self.substeps
         self.terminate_on_failure = bool(terminate_on_failure)
         self.render_mode = render_mode
-        self.observation_space = observation_space_for(system)
+        self.observation_space = observation_space_for(system, task)
         m = system.control_dim
         self.action_space = gym.spaces.Box(-1.0, 1.0, (m,), dtype=np.float32)
         lo, hi = system.control_set.bounds
@@ -140,6 +144,8 @@ class ReachabilityEnv(gym.Env):
         self._c_span = tuple(h - l for l, h in zip(lo, hi))
         self._is_box = type(system.control_set).__name__ == "Box"
         self._s: list[float] = []
+        self._e: list[float] = []  # task-side states (Task.extra_names)
+        self._extra = bool(task.extra_names)
         self._steps = 0
         self._progress = 0.0
         self._renderer = None
@@ -162,7 +168,14 @@ class ReachabilityEnv(gym.Env):
         return max(self.task.deadline_steps - self._steps, 0) * self.task.dt
 
     def _obs(self) -> np.ndarray:
+        if self._extra:
+            return np.array(self.task.observation(self._s + self._e, FloatOps), dtype=np.float32)
         return np.array(self._s, dtype=np.float32)
+
+    @property
+    def task_state(self) -> np.ndarray:
+        """The task-side states (``task.extra_names``; empty for most tasks), float64 copy."""
+        return np.array(self._e, dtype=np.float64)
 
     def _info(self, **extra: Any) -> dict:
         return {"cost": 0.0, "target": float(self.system.target_columns(self._s, FloatOps)),
@@ -183,7 +196,9 @@ class ReachabilityEnv(gym.Env):
             x = self.task.sample_initial_state(self.np_random)
         self._s = self.system.wrap_columns(x.tolist())
         self._steps = 0
-        self._progress = float(self.task.progress(self._s, FloatOps))
+        if self._extra:
+            self._e = [float(v) for v in self.task.initial_extra(self.np_random, np.asarray(x))]
+        self._progress = float(self.task.progress(self._s + self._e, FloatOps))
         if self.disturbance is not None:
             if seed is not None or self._d_rng is None:
                 self._d_rng = np.random.default_rng(None if seed is None else (int(seed), SEED_TAG))
@@ -220,16 +235,20 @@ class ReachabilityEnv(gym.Env):
             d = self.disturbance(np.asarray([s], dtype=np.float64),
                                  np.asarray([self._steps * self.task.dt]),
                                  np.asarray([self.time_to_go]))[0].tolist()
+        if self._extra:
+            self._e = self.task.step_extra(s, self._e, u, self.task.dt, FloatOps)
         for _ in range(self.substeps):
             s = self._integrate(self.system, s, u, self._h, FloatOps, d)
         self._s = s
         self._steps += 1
         task = self.task
+        if self._extra:
+            s = s + self._e  # the task methods see the task-side states after the system's
         progress = float(task.progress(s, FloatOps))
         reward = progress - self._progress
         self._progress = progress
         success = bool(task.success(s, FloatOps))
-        out = not task.in_domain(s)
+        out = task.ends_on_domain_exit and not task.in_domain(s)
         failure = bool(task.failure(s, FloatOps))
         missed = (task.deadline_steps is not None and self._steps >= task.deadline_steps
                   and not success)

@@ -21,6 +21,8 @@ Kinds (:func:`make_disturbance`):
   ``tau = clip(time_to_go, 0, T)`` for reach. The value function is the one given, or the
   default registered for the system (:func:`register_default_adversary`; the shipped model's,
   registered by :mod:`training.pretrained` when it is imported; a grid value works too);
+* ``"pursuit"`` (Air3D only): pure-pursuit guidance, the pursuer turns towards the evader,
+  ``d = clip(gain * wrap(atan2(-y, -x) - psi), -omega_p, omega_p)`` (:class:`PursuitDisturbance`);
 * a callable ``(state [n], t) -> d [k]``, applied row by row; its output must lie in the box
   (a ``ValueError`` otherwise);
 * a :class:`DisturbanceSignal` instance.
@@ -37,10 +39,10 @@ import torch
 from hj_envs.system import ControlAffineSystem
 
 __all__ = ["DISTURBANCE_KINDS", "SEED_TAG", "AdversarialDisturbance", "CallableDisturbance",
-           "DisturbanceSignal", "RandomDisturbance", "default_adversary", "make_disturbance",
-           "register_default_adversary"]
+           "DisturbanceSignal", "PursuitDisturbance", "RandomDisturbance", "default_adversary",
+           "make_disturbance", "register_default_adversary"]
 
-DISTURBANCE_KINDS = ("none", "random", "adversarial")
+DISTURBANCE_KINDS = ("none", "random", "adversarial", "pursuit")
 #: default switching period of the random signal (seconds)
 RANDOM_PERIOD = 0.25
 #: tolerance of the box check on a callable's output
@@ -170,6 +172,28 @@ class AdversarialDisturbance(DisturbanceSignal):
         return "adversarial(best response to a value function)"
 
 
+class PursuitDisturbance(DisturbanceSignal):
+    """Air3D's pursuer flying pure pursuit: it turns its heading towards the evader at
+    ``gain`` (1/s) times the heading error, saturated at its turn rate (module docstring). The
+    evader is at ``-(x, y)`` from the pursuer in the evader's frame, where the pursuer's heading is
+    ``psi``."""
+
+    def __init__(self, system: ControlAffineSystem, gain: float = 4.0):
+        super().__init__(system)
+        if system.name != "air3d":
+            raise ValueError(f"disturbance='pursuit' is Air3D's pursuer; {system.name} has none")
+        self.gain = float(gain)
+
+    def __call__(self, states, elapsed, time_to_go, rows=None):
+        x, y, psi = states[:, 0], states[:, 1], states[:, 2]
+        err = np.arctan2(-y, -x) - psi
+        err = (err + np.pi) % (2 * np.pi) - np.pi
+        return np.clip(self.gain * err, self.low[0], self.high[0])[:, None]
+
+    def describe(self) -> str:
+        return f"pursuit(gain={self.gain:g})"
+
+
 class CallableDisturbance(DisturbanceSignal):
     """A user's ``fn(state [n], t) -> d [k]``, row by row, checked against the box."""
 
@@ -211,6 +235,8 @@ def make_disturbance(system: ControlAffineSystem, disturbance: Any = "none", *,
     if isinstance(disturbance, str):
         if disturbance == "random":
             return RandomDisturbance(system, period)
+        if disturbance == "pursuit":
+            return PursuitDisturbance(system)
         if disturbance == "adversarial":
             vf = value_function if value_function is not None else default_adversary(system)
             return AdversarialDisturbance(system, vf)

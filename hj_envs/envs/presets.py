@@ -5,7 +5,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from hj_envs.envs.tasks import Dubins3DGoalTask, MultiVehicleSwapTask, TargetReachTask, Task
+from hj_envs.envs.tasks import (
+    Air3DEvadeTask,
+    Dubins3DGoalTask,
+    MultiVehicleSwapTask,
+    TargetReachTask,
+    Task,
+)
 from hj_envs.system import ControlAffineSystem
 from hj_envs.systems import make_system
 
@@ -33,6 +39,7 @@ ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] =
     "multi-vehicle-collision": ("multi-vehicle-collision", MultiVehicleSwapTask,
                                 "hj_envs/MultiVehicleCollision-v0"),
     "rocket-landing": ("rocket-landing", _rocket_task, "hj_envs/RocketLanding-v0"),
+    "air3d": ("air3d", Air3DEvadeTask, "hj_envs/Air3D-v0"),
 }
 
 
@@ -41,6 +48,8 @@ ENV_DEFAULTS: dict[str, dict] = {
     # the windy car blows a random wind unless told otherwise (disturbance="none" is the calm car
     # with the windy car's model; "adversarial" the shipped model's best response)
     "dubins3d-avoid-wind": {"disturbance": "random"},
+    # the pursuer chases (pure pursuit) unless told otherwise ("random", "adversarial", ...)
+    "air3d": {"disturbance": "pursuit"},
 }
 
 

@@ -9,6 +9,8 @@ unsafely:
 * ``TargetReachTask``: reach the system's target set before its horizon runs out (Dubins3D reach,
   rocket landing).
 * ``MultiVehicleSwapTask``: three cars swap places through the shared centre.
+* ``Air3DEvadeTask``: the Air3D evader flies to a waypoint ahead while the pursuer, which starts
+  ahead and closing, chases it; the straight path meets the pursuer.
 
 Conventions for every task: ``failure`` marks states in the failure set (``info["cost"] = 1``);
 ``success`` ends an episode with ``success_bonus``; leaving the domain ends it too (a failure for
@@ -25,7 +27,8 @@ import numpy as np
 
 from hj_envs.system import Column, ControlAffineSystem
 
-__all__ = ["Dubins3DGoalTask", "MultiVehicleSwapTask", "Task", "TargetReachTask"]
+__all__ = ["Air3DEvadeTask", "Dubins3DGoalTask", "MultiVehicleSwapTask", "Task",
+           "TargetReachTask"]
 
 
 class Task:
@@ -39,9 +42,36 @@ class Task:
     deadline_steps: int | None = None
     #: reward added on the step that reaches success
     success_bonus: float = 10.0
+    #: task-side states beyond the system's (e.g. the evader's world pose in a relative-coordinates
+    #: game): the env integrates them with :meth:`step_extra`, the task methods receive them
+    #: appended to the system's columns, and the safety filter never sees them
+    extra_names: tuple[str, ...] = ()
+    #: whether leaving the system's domain ends an episode (a pursuer far away ends nothing)
+    ends_on_domain_exit: bool = True
 
     def __init__(self, system: ControlAffineSystem):
         self.system = system
+
+    # ------------------------------------------------------------------ task-side state
+    def initial_extra(self, rng: np.random.Generator, x: np.ndarray) -> np.ndarray:
+        """The task-side states ``[len(extra_names)]`` at a reset from the system state ``x``."""
+        return np.zeros(0)
+
+    def step_extra(self, s: Sequence[Column], e: Sequence[Column], u: Sequence[Column],
+                   dt: float, ops: type) -> list[Column]:
+        """The task-side states one env step later, from the system's columns ``s`` and the
+        task-side columns ``e`` before the step and the control ``u`` held over it."""
+        return []
+
+    def observation(self, s: Sequence[Column], ops: type) -> list[Column]:
+        """The observation's columns from the full columns ``s`` (system, then task-side): the
+        system state first, always (``obs[:n]`` is what the filter reads), then any task
+        features. Default: the system state alone."""
+        return list(s[:self.system.state_dim])
+
+    def observation_extra_bounds(self) -> tuple[list[float], list[float]]:
+        """Bounds of the observation's task features after the state (none by default)."""
+        return [], []
 
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """One initial state ``[n]`` (float64), drawn with ``rng``."""
@@ -204,6 +234,86 @@ class MultiVehicleSwapTask(Task):
 
     def params(self):
         return {**super().params(), "ring": self.ring, "goal_radius": self.goal_radius}
+
+
+class Air3DEvadeTask(Task):
+    """Air3D (relative coordinates, :class:`~hj_envs.systems.air3d.Air3D`): reach a waypoint while
+    the pursuer chases.
+
+    The system's state is the pursuer's position and heading relative to the evader, which is
+    all the filter needs. The task keeps the evader's own world pose ``(X, Y, Theta)`` as
+    task-side states (:attr:`Task.extra_names`), integrated with the same control and RK4 step:
+    ``X' = v_e cos(Theta)``, ``Y' = v_e sin(Theta)``, ``Theta' = u``. The pursuer's world pose is
+    derived from both, ``(X, Y) + R(Theta) (x, y)`` with heading ``Theta + psi``, so the two
+    frames agree by construction.
+
+    Start: evader at the origin heading along ``+X``; pursuer ahead and closing,
+    ``x ~ U(0.55, 0.95)``, ``y ~ U(-0.3, 0.3)``, ``psi ~ pi + U(-0.5, 0.5)``. Waypoint: a disk of
+    radius ``waypoint_radius`` at ``waypoint`` (world frame), straight ahead. Observation: the
+    relative state, then the waypoint in the evader's frame ``R(-Theta) (W - (X, Y))``.
+    Reward: the decrease of the distance to the waypoint divided by ``v_e dt`` (about +1 a step
+    flying straight at it), plus ``success_bonus`` on arrival. Failure: capture,
+    ``x^2 + y^2 <= r^2``. Leaving the relative domain (the pursuer more than 1 away) ends
+    nothing.
+    """
+
+    dt = 0.05
+    max_episode_steps = 80
+    extra_names = ("X", "Y", "Theta")
+    ends_on_domain_exit = False
+
+    def __init__(self, system: ControlAffineSystem, waypoint: tuple[float, float] = (2.0, 0.0),
+                 waypoint_radius: float = 0.15):
+        super().__init__(system)
+        self.waypoint = (float(waypoint[0]), float(waypoint[1]))
+        self.waypoint_radius = float(waypoint_radius)
+        self._v = float(system.evader_speed)
+        self._scale = 1.0 / (self._v * self.dt)
+
+    def sample_initial_state(self, rng):
+        psi = math.pi + rng.uniform(-0.5, 0.5)
+        psi = (psi + math.pi) % (2 * math.pi) - math.pi
+        return np.array([rng.uniform(0.55, 0.95), rng.uniform(-0.3, 0.3), psi])
+
+    def initial_extra(self, rng, x):
+        return np.zeros(3)
+
+    def step_extra(self, s, e, u, dt, ops):
+        v, w = self._v, u[0]
+
+        def f(th):
+            return v * ops.cos(th), v * ops.sin(th)
+
+        # RK4 with the turn rate held: the heading is linear in time over the step
+        th0 = e[2]
+        k1, k2, k4 = f(th0), f(th0 + 0.5 * dt * w), f(th0 + dt * w)
+        return [e[0] + dt / 6.0 * (k1[0] + 4.0 * k2[0] + k4[0]),
+                e[1] + dt / 6.0 * (k1[1] + 4.0 * k2[1] + k4[1]), th0 + dt * w]
+
+    def _to_waypoint(self, s):
+        return self.waypoint[0] - s[3], self.waypoint[1] - s[4]
+
+    def observation(self, s, ops):
+        dx, dy = self._to_waypoint(s)
+        c, sn = ops.cos(s[5]), ops.sin(s[5])
+        return [s[0], s[1], s[2], c * dx + sn * dy, -sn * dx + c * dy]
+
+    def observation_extra_bounds(self):
+        return [-5.0, -5.0], [5.0, 5.0]
+
+    def _dist(self, s, ops):
+        dx, dy = self._to_waypoint(s)
+        return ops.sqrt(dx * dx + dy * dy)
+
+    def success(self, s, ops):
+        return self._dist(s, ops) <= self.waypoint_radius
+
+    def progress(self, s, ops):
+        return -self._scale * self._dist(s, ops)
+
+    def params(self):
+        return {**super().params(), "waypoint": list(self.waypoint),
+                "waypoint_radius": self.waypoint_radius}
 
 
 def _negate(mask: Column) -> Column:

@@ -80,7 +80,7 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         self.terminate_on_failure = bool(terminate_on_failure)
         self.max_episode_steps = int(max_episode_steps or task.max_episode_steps)
         self.device = torch.device(device)
-        self.single_observation_space = observation_space_for(system)
+        self.single_observation_space = observation_space_for(system, task)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (system.control_dim,), np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -88,6 +88,9 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         n = self.num_envs
         self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
         self._x = torch.zeros(n, system.state_dim, dtype=torch.float64, device=self.device)
+        # task-side states (Task.extra_names), one row per sub-env
+        self._extra = bool(task.extra_names)
+        self._e = torch.zeros(n, len(task.extra_names), dtype=torch.float64, device=self.device)
         self._progress = torch.zeros(n, dtype=torch.float64, device=self.device)
         self._steps = np.zeros(n, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
@@ -111,7 +114,13 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         x = torch.stack(self.system.wrap_columns(self._cols(x)), -1)
         idx = torch.as_tensor(rows, device=self.device)
         self._x[idx] = x
-        self._progress[idx] = _col(self.task.progress(self._cols(x), TorchOps), x[:, 0])
+        cols = self._cols(x)
+        if self._extra:
+            e = np.stack([self.task.initial_extra(self._rngs[i], np.asarray(states[j]))
+                          for j, i in enumerate(rows)])
+            self._e[idx] = torch.as_tensor(e, dtype=torch.float64, device=self.device)
+            cols = cols + self._cols(self._e[idx])
+        self._progress[idx] = _col(self.task.progress(cols, TorchOps), x[:, 0])
         self._steps[rows] = 0
         self._autoreset[rows] = False
         if self.disturbance is not None:
@@ -129,6 +138,10 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         return self._obs()[rows]
 
     def _obs(self) -> np.ndarray:
+        if self._extra:
+            cols = self.task.observation(self._cols(self._x) + self._cols(self._e), TorchOps)
+            return torch.stack([_col(c, self._x[:, 0]) for c in cols], -1).to(
+                torch.float32).cpu().numpy()
         return self._x.to(torch.float32).cpu().numpy()
 
     # ------------------------------------------------------------------ gymnasium API
@@ -179,15 +192,21 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
             if live.size:
                 d_np[live] = self.disturbance(self.states[live], elapsed[live], to_go[live], live)
             dc = list(torch.as_tensor(d_np, dtype=torch.float64, device=self.device).unbind(-1))
+        if self._extra:
+            e_new = self.task.step_extra(s, self._cols(self._e), uc, task.dt, ops)
         for _ in range(self.substeps):
             s = self._integrate(self.system, s, uc, self._h, ops, dc)
         x = torch.stack([_col(c, self._x[:, 0]) for c in s], -1)
         zero = x[:, 0]
+        if self._extra:
+            self._e = torch.stack([_col(c, zero) for c in e_new], -1)
+            s = list(s) + list(self._e.unbind(-1))
         progress = _col(task.progress(s, ops), zero)
         reward = progress - self._progress
         success = _col(task.success(s, ops), zero).bool()
         inside = task.in_domain(s)
-        out = ~inside if isinstance(inside, torch.Tensor) else torch.zeros_like(success)
+        out = (~inside if isinstance(inside, torch.Tensor) and task.ends_on_domain_exit
+               else torch.zeros_like(success))
         failure = _col(task.failure(s, ops), zero).bool()
         self._steps += 1
         steps = torch.as_tensor(self._steps, device=self.device)

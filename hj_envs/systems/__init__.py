@@ -61,15 +61,26 @@ def _from_stored(factory: Callable[..., ControlAffineSystem], params: dict
 
 
 def registry_name(system: ControlAffineSystem) -> str | None:
-    """The registry name that rebuilds ``system`` with its params, or None."""
+    """The registry name that rebuilds ``system`` with its params, or None. Where several do
+    (a ``partial`` factory's keywords are overridden by the params), the one whose own keywords
+    agree with the most params wins: ``"dubins3d-reach"`` for a reach car, not
+    ``"dubins3d-avoid"`` with ``mode="reach"``."""
+    params = system.params()
+    best, best_score = None, -1
     for key, factory in SYSTEMS.items():
         try:
-            candidate = _from_stored(factory, system.params())
+            candidate = _from_stored(factory, params)
         except (TypeError, ValueError):
             continue
-        if candidate.same_as(system):
-            return key
-    return None
+        if not candidate.same_as(system):
+            continue
+        own = getattr(factory, "keywords", None) or {}
+        if any(k in params and params[k] != v for k, v in own.items()):
+            continue  # the params override this factory's own choice
+        score = sum(1 for k, v in own.items() if params.get(k) == v)
+        if score > best_score:
+            best, best_score = key, score
+    return best
 
 
 def system_from_spec(spec: dict) -> ControlAffineSystem:
