@@ -247,3 +247,35 @@ def test_air3d_vector_env_matches_single_envs():
             o, r, *_ = e.step(a[i])
             np.testing.assert_allclose(vobs[i], o, atol=1e-5)
             assert abs(vr[i] - r) < 1e-5
+
+
+def test_the_filters_worst_corner_lookahead_against_a_dense_search():
+    """The look-ahead value is the minimum over the disturbance box's corners. Against a dense
+    21 x 21 search of the box (which contains the corners) it can only be larger, by at most the
+    second-order term (w dt)^2 / r of a value that curves like the distance to the obstacle."""
+    from safety_filter import SafetyFilter
+
+    s = Dubins3D(wind=0.15)
+    vf = AnalyticValueFunction(
+        s, lambda x, tau: torch.hypot(x[:, 0], x[:, 1]) - 0.25 + 0.05 * torch.sin(x[:, 2]),
+        name="smooth")
+    f = SafetyFilter(vf, 0.0, margin=0.0, dt=0.05)
+    g = torch.Generator().manual_seed(0)
+    x = s.sample_domain(256, generator=g, dtype=torch.float64)
+    x = x[torch.hypot(x[:, 0], x[:, 1]) > 0.3]
+    u = f.control_of(torch.rand(x.shape[0], 1, generator=g, dtype=torch.float64) * 2 - 1)
+    v_corner, x_worst = f.lookahead_value(x, u, 1.0)
+    grid = torch.linspace(-0.15, 0.15, 21, dtype=torch.float64)
+    dense = torch.full((x.shape[0],), float("inf"), dtype=torch.float64)
+    for dx in grid:
+        for dy in grid:
+            d = torch.tensor([dx, dy], dtype=torch.float64).expand(x.shape[0], -1)
+            v = vf.value(f.lookahead(x, u, d).float(), 1.0).double()
+            dense = torch.minimum(dense, v)
+    gap = v_corner.double() - dense
+    assert float(gap.min()) >= -1e-6  # the corners are among the searched points
+    assert float(gap.max()) <= (0.15 * 0.05) ** 2 / 0.3 * 2
+    # and the worst corner is worse than no wind at all
+    calm = vf.value(f.lookahead(x, u, torch.zeros(x.shape[0], 2, dtype=torch.float64)).float(), 1.0)
+    assert bool((v_corner <= calm + 1e-7).all()) and bool((v_corner < calm - 1e-4).any())
+    assert x_worst.shape == x.shape

@@ -3,6 +3,8 @@
 * :mod:`~safety_filter.filtering.core`: :class:`SafetyFilter` and the switching rule;
 * :mod:`~safety_filter.filtering.smooth`, :mod:`~safety_filter.filtering.barrier`: the other modes;
 * :mod:`~safety_filter.filtering.plans`: plan checks (simulate each backup plan as it starts);
+* :mod:`~safety_filter.filtering.lookahead`: the step model (controls, look-ahead, worst
+  disturbance corner, safe action);
 * :mod:`~safety_filter.filtering.levels`: the level a filter switches at, from a certificate and
   its band;
 * :mod:`~safety_filter.filtering.info`: :class:`FilterInfo`, the per-row record of a batch;

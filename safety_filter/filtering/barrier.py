@@ -112,9 +112,7 @@ class BarrierMode:
         projected, lam, feasible = project_halfspace_box(a, w, b)
         moved = feasible & (lam > 0)
         proposal = torch.where(moved[:, None], projected.to(torch.float32), a)
-        nxt = self.lookahead(states, self.control_of(proposal))
-        with torch.no_grad():
-            value = self.value_function.value(nxt.to(torch.float32), tau_next)
+        value, _ = self.lookahead_value(states, self.control_of(proposal), tau_next)
         fallback = ~feasible | ~self.passes(value)
         applied = proposal.clone()
         rows, started, tau, backup_tau, new_elapsed, restarted, expired = self._backup_plan(

@@ -64,13 +64,13 @@ Gymnasium.
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 import numpy as np
 import torch
 
 from hj_envs.integrators import INTEGRATORS
-from hj_envs.ops import TorchOps
 from hj_envs.system import ControlAffineSystem
 from hj_envs.value import ValueFunction
 from safety_filter.filtering.barrier import DEFAULT_GAMMA_DT, BarrierMode
@@ -81,6 +81,7 @@ from safety_filter.filtering.levels import (
     filter_levels,
     require_env_system,
 )
+from safety_filter.filtering.lookahead import Lookahead
 from safety_filter.filtering.plans import PLAN_EXPIRY_RTOL, PlanChecks
 from safety_filter.filtering.smooth import SMOOTH_ANTICIPATE, SMOOTH_HOLD, SmoothMode
 from safety_filter.trust.policy import resolve_trust
@@ -124,7 +125,7 @@ def _check_options(mode: str, margin: float | None, integrator: str, substeps: i
                          f"got {plan_check!r}")
 
 
-class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
+class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
     """The safety filter on batches of states, in three modes.
 
     **switch** (least restrictive; module docstring for the rule): the agent's action passes
@@ -217,6 +218,12 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
         lo, hi = self.system.control_set.bounds
         self._lo, self._hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         self._is_box = type(self.system.control_set).__name__ == "Box"
+        # the disturbance box's corners, [2^k, k] float64, for the worst-case look-ahead
+        self._corners = None
+        if self.system.disturbance_set is not None:
+            d_lo, d_hi = self.system.disturbance_set.bounds
+            self._corners = torch.tensor(list(itertools.product(*zip(d_lo, d_hi))),
+                                         dtype=torch.float64)
         if margin is None:
             self.margin = self.default_margin(int(margin_samples), int(margin_seed))
             self.margin_source = (f"step_value_change(samples={int(margin_samples)}, "
@@ -256,28 +263,6 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
                    margin_samples=margin_samples, margin_seed=margin_seed, trust=trust)
 
     # ------------------------------------------------------------------ pieces
-    def control_of(self, actions: torch.Tensor) -> torch.Tensor:
-        """Physical controls ``[B, m]`` (float64) for actions ``[B, m]``: clip to ``[-1, 1]``, then
-        ``lo + (a + 1) / 2 * (hi - lo)`` (projected for non-box control sets, through NumPy)."""
-        a = actions.to(torch.float64).clamp(-1.0, 1.0)
-        lo = torch.as_tensor(self._lo, device=a.device)
-        span = torch.as_tensor(self._hi - self._lo, device=a.device)
-        u = lo + 0.5 * (a + 1.0) * span
-        if not self._is_box:
-            u = torch.as_tensor(self.system.control_set.project(u.cpu().numpy()),
-                                dtype=torch.float64, device=a.device)
-        return u
-
-    def lookahead(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """``Phi(x, u)``: one env step with the env's integrator, ``[B, n], [B, m] -> [B, n]``
-        in ``states``' dtype."""
-        s = list(states.unbind(-1))
-        u = list(controls.to(states.dtype).unbind(-1))
-        for _ in range(self.substeps):
-            s = self._integrate(self.system, s, u, self._h, TorchOps)
-        return torch.stack([c if isinstance(c, torch.Tensor) else torch.full_like(states[:, 0], c)
-                            for c in s], -1)
-
     def passes(self, value: torch.Tensor) -> torch.Tensor:
         """``[B]`` bool: avoid ``V > delta + margin``, reach ``V < delta - margin``."""
         if self.system.mode == "avoid":
@@ -297,22 +282,6 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
         with torch.no_grad():
             v = self.value_function.value(states.to(torch.float32), float(self.system.horizon))
         return v > self.delta if self.system.mode == "avoid" else v < self.delta
-
-    def safe_action(self, states: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
-        """``clip(2 (u* - lo) / (hi - lo) - 1, -1, 1)`` with ``u* = u*(x, grad V(x, tau))``:
-        ``[B, n], [B] | float -> [B, m]`` float32 (one value-and-gradient call)."""
-        x = states.to(torch.float32)
-        t = torch.as_tensor(tau, device=x.device).to(torch.float32)
-        with torch.no_grad():
-            _, grad = self.value_function.value_and_gradient(x, t)
-        return self._action_of_gradient(x, grad)
-
-    def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-        """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""
-        u = self.system.optimal_control(x, grad).to(torch.float64)
-        lo = torch.as_tensor(self._lo, device=u.device)
-        hi = torch.as_tensor(self._hi, device=u.device)
-        return (2.0 * (u - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0).to(torch.float32)
 
     def check_actions(self, actions: Any, batch: int) -> torch.Tensor:
         """``actions`` as a float32 tensor ``[batch, m]``, or a ``ValueError``/``TypeError`` that
@@ -376,9 +345,7 @@ class SafetyFilter(SmoothMode, BarrierMode, PlanChecks):
             return self._filter_smooth(states, a, tau_next, t_left, elapsed)
         if self.mode == "barrier":
             return self._filter_barrier(states, a, tau_next, t_left, elapsed)
-        nxt = self.lookahead(states, self.control_of(a))
-        with torch.no_grad():
-            value = self.value_function.value(nxt.to(torch.float32), tau_next)
+        value, _ = self.lookahead_value(states, self.control_of(a), tau_next)
         active = ~self.passes(value)
         applied = a.clone()
         rows, started, tau, backup_tau, new_elapsed, restarted, expired = self._backup_plan(

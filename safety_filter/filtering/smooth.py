@@ -139,9 +139,7 @@ class SmoothMode:
     def _filter_smooth(self, states: torch.Tensor, a: torch.Tensor, tau_next: torch.Tensor | float,
                        t_left: torch.Tensor | None, elapsed: torch.Tensor
                        ) -> tuple[torch.Tensor, FilterInfo]:
-        nxt = self.lookahead(states, self.control_of(a))
-        with torch.no_grad():
-            value = self.value_function.value(nxt.to(torch.float32), tau_next)
+        value, nxt = self.lookahead_value(states, self.control_of(a), tau_next)
         fail = ~self.passes(value)  # the rows switch mode acts on
         fail = fail | self._anticipated(nxt, a, tau_next)
         applied = a.clone()
@@ -181,9 +179,7 @@ class SmoothMode:
                 ok[todo] = met
             cand32 = best.to(torch.float32)
             # the look-ahead check on the action as applied (float32), as switch mode's
-            nx = self.lookahead(x, self.control_of(cand32))
-            with torch.no_grad():
-                check = self.value_function.value(nx.to(torch.float32), tn)
+            check, _ = self.lookahead_value(x, self.control_of(cand32), tn)
             smaller = ((cand32.double() - a0).norm(dim=-1)
                        <= (backup.double() - a0).norm(dim=-1))
             take = ok & self.passes(check) & smaller  # a passing correction, no larger than

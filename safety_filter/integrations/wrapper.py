@@ -175,7 +175,8 @@ class SafetyFilterWrapper(gym.Wrapper):
             agent = arr.astype(np.float32)
         if not np.isfinite(agent).all():  # NaN, inf, or finite float64 beyond float32's range
             self.filter.check_actions(agent[None], 1)
-        if self.float_path and self.filter.mode == "switch" and not self.filter.plan_check:
+        if (self.float_path and self.filter.mode == "switch" and not self.filter.plan_check
+                and self.system.disturbance_set is None):  # a disturbance: the core's corners
             applied, active, value, tau, extra = self._step_floats(base, agent)
         else:
             applied, active, value, tau, extra = self._step_core(base, agent)

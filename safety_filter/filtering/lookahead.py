@@ -1,0 +1,83 @@
+"""The filter's model of one env step: actions to controls, the look-ahead ``Phi(x, u, d)``, the
+value the pass test reads (worst over the disturbance box's corners where there is one), and the
+optimal safe control ``u*(x, grad V)`` as an action."""
+
+from __future__ import annotations
+
+import torch
+
+from hj_envs.ops import TorchOps
+
+__all__ = ["Lookahead"]
+
+
+class Lookahead:
+    """The step model of :class:`~safety_filter.filtering.core.SafetyFilter`: a mixin that reads
+    the filter's system, value function, integrator, step and control bounds."""
+
+    def control_of(self, actions: torch.Tensor) -> torch.Tensor:
+        """Physical controls ``[B, m]`` (float64) for actions ``[B, m]``: clip to ``[-1, 1]``, then
+        ``lo + (a + 1) / 2 * (hi - lo)`` (projected for non-box control sets, through NumPy)."""
+        a = actions.to(torch.float64).clamp(-1.0, 1.0)
+        lo = torch.as_tensor(self._lo, device=a.device)
+        span = torch.as_tensor(self._hi - self._lo, device=a.device)
+        u = lo + 0.5 * (a + 1.0) * span
+        if not self._is_box:
+            u = torch.as_tensor(self.system.control_set.project(u.cpu().numpy()),
+                                dtype=torch.float64, device=a.device)
+        return u
+
+    def lookahead(self, states: torch.Tensor, controls: torch.Tensor,
+                  disturbances: torch.Tensor | None = None) -> torch.Tensor:
+        """``Phi(x, u, d)``: one env step with the env's integrator, ``[B, n], [B, m] (, [B, k])
+        -> [B, n]`` in ``states``' dtype (no disturbance input when ``disturbances`` is None)."""
+        s = list(states.unbind(-1))
+        u = list(controls.to(states.dtype).unbind(-1))
+        d = None if disturbances is None else list(disturbances.to(states.dtype).unbind(-1))
+        for _ in range(self.substeps):
+            s = self._integrate(self.system, s, u, self._h, TorchOps, d)
+        return torch.stack([c if isinstance(c, torch.Tensor) else torch.full_like(states[:, 0], c)
+                            for c in s], -1)
+
+    def lookahead_value(self, states: torch.Tensor, controls: torch.Tensor,
+                        tau: torch.Tensor | float) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(v [B], x' [B, n])``: the value the pass test reads at the look-ahead state.
+
+        Without a disturbance input ``v = V(Phi(x, u), tau)``. With one (a box ``D``), the
+        look-ahead must pass for the worst disturbance of the box over the step:
+        ``v = min_{d in corners(D)} V(Phi(x, u, d), tau)`` (reach: ``max``), and ``x'`` is the
+        state of the worst corner. The corners are exact for the linearisation
+        ``V(Phi(x, u, d)) ~ V(Phi(x, u, 0)) + dt grad V . E d`` (linear in ``d``, so extreme at a
+        vertex of the box); the error is second order in ``dt`` (tested against a dense search
+        of the box). One value query of ``B * 2^k`` rows."""
+        corners = self._corners
+        if corners is None:
+            nxt = self.lookahead(states, controls)
+            with torch.no_grad():
+                return self.value_function.value(nxt.to(torch.float32), tau), nxt
+        c = corners.shape[0]
+        b = states.shape[0]
+        d = corners.to(states.device).repeat_interleave(b, 0)  # [C * B, k], corner-major
+        nxt = self.lookahead(states.repeat(c, 1), controls.repeat(c, 1), d)
+        tt = tau.repeat(c) if isinstance(tau, torch.Tensor) and tau.ndim else tau
+        with torch.no_grad():
+            v = self.value_function.value(nxt.to(torch.float32), tt).reshape(c, b)
+        worst = v.argmin(0) if self.system.mode == "avoid" else v.argmax(0)
+        rows = torch.arange(b, device=states.device)
+        return v[worst, rows], nxt.reshape(c, b, -1)[worst, rows]
+
+    def safe_action(self, states: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
+        """``clip(2 (u* - lo) / (hi - lo) - 1, -1, 1)`` with ``u* = u*(x, grad V(x, tau))``:
+        ``[B, n], [B] | float -> [B, m]`` float32 (one value-and-gradient call)."""
+        x = states.to(torch.float32)
+        t = torch.as_tensor(tau, device=x.device).to(torch.float32)
+        with torch.no_grad():
+            _, grad = self.value_function.value_and_gradient(x, t)
+        return self._action_of_gradient(x, grad)
+
+    def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+        """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""
+        u = self.system.optimal_control(x, grad).to(torch.float64)
+        lo = torch.as_tensor(self._lo, device=u.device)
+        hi = torch.as_tensor(self._hi, device=u.device)
+        return (2.0 * (u - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0).to(torch.float32)
