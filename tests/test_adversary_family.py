@@ -58,7 +58,7 @@ def test_the_falsifier_finds_what_an_exhaustive_search_finds():
         for b in corners:
             seq = torch.stack([a, b])
 
-            def dist(k, idx, seq=seq):
+            def dist(k, idx, x, seq=seq):
                 return seq[min(int(math.floor(k * 0.01 / 0.5 + 1e-9)), 1)].expand(idx.shape[0], -1)
 
             with torch.no_grad():

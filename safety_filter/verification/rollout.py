@@ -240,10 +240,11 @@ def _policy_step(vf, system, x: torch.Tensor, tau: float, dt: float, method: str
 
 def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool, disturbance=None,
                    running_min: torch.Tensor | None = None):
-    """Roll one chunk out; ``disturbance(k, idx) -> [len(idx), k]`` (the rows' indices in ``x0``)
-    replaces the best response when given. ``running_min`` (``[B]``, filled with ``+inf`` by the
-    caller) receives ``min l`` over the steps each row was simulated for (with shortcuts, a row
-    stops once its outcome is decided: an upper bound on ``J``, the falsifier's score)."""
+    """Roll one chunk out; ``disturbance(k, idx, x) -> [len(idx), k]`` (step ``k``, the live rows'
+    indices in ``x0`` and their states) replaces the best response when given. ``running_min``
+    (``[B]``, filled with ``+inf`` by the caller) receives ``min l`` over the steps each row was
+    simulated for (with shortcuts, a row stops once its outcome is decided: an upper bound on
+    ``J``, the falsifier's score)."""
     system = vf.system
     horizon = system.horizon
     K = config.steps(horizon)
@@ -297,7 +298,7 @@ def _rollout_chunk(vf, x0: torch.Tensor, config: RolloutConfig, full: bool, dist
                 break
         if k == K:
             break
-        d = None if disturbance is None else disturbance(k, idx).to(x.dtype)
+        d = None if disturbance is None else disturbance(k, idx, x).to(x.dtype)
         x = _policy_step(vf, system, x, time_left, dt, method, d)
         state_steps += x.shape[0]
         l = system.target(x)
@@ -363,7 +364,7 @@ def _falsify(vf, x0: torch.Tensor, config: RolloutConfig, chunk: int, full: bool
         seq = _corners(system, bits.reshape(-1, p_n, k)).to(x0.device)  # [L * M, P, k]
         xs = x0[live.to(x0.device)].repeat_interleave(m, 0)
 
-        def dist(step: int, idx: torch.Tensor, seq=seq) -> torch.Tensor:
+        def dist(step: int, idx: torch.Tensor, x: torch.Tensor, seq=seq) -> torch.Tensor:
             return seq[idx, _piece(step, dt, period, p_n)]
 
         runmin = torch.full((xs.shape[0],), math.inf, dtype=xs.dtype, device=xs.device)
@@ -398,7 +399,7 @@ def _family_chunk(vf, chunk: torch.Tensor, config: RolloutConfig, full: bool, in
             if not todo.numel():
                 break
 
-            def dist(step: int, idx: torch.Tensor, sig=sig) -> torch.Tensor:
+            def dist(step: int, idx: torch.Tensor, x: torch.Tensor, sig=sig) -> torch.Tensor:
                 return sig[_piece(step, config.dt, config.signal_period, pieces)].expand(
                     idx.shape[0], -1)
 
