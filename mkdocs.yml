@@ -67,6 +67,7 @@ nav:
   - Environments: environments.md
   - Safety filter: safety-filter.md
   - Verification and certificates: verification.md
+  - Games and disturbances: games.md
   - Training and refinement: training.md
   - Adding a system: adding-a-system.md
   - Command line: cli.md

@@ -56,7 +56,7 @@ def _perturb(vf, scale: float, seed: int = 0):
     out = copy.deepcopy(vf)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for p in out.model.parameters():
+        for p in out.net.parameters():
             p.add_(scale * p.std() * torch.randn(p.shape, generator=g, dtype=p.dtype))
     return out
 

@@ -9,7 +9,9 @@ Euler, dt = 0.0025, reach rollouts fail on leaving the domain; ``--robust-k K`` 
 test discard K failures, with N sized for it), sealed and signed with the
 project's private key; it is refused (nothing is written) unless it converges and the validation
 rate stays below epsilon. Run ``scripts/band_certificates.py --models NAME`` afterwards for the
-band file. Results are printed and stored in ``benchmarks/results/shipped_<name>.json``.
+band file. Results are printed and stored in ``benchmarks/results/shipped_<name>.json``. For a
+system with a disturbance input, ``--random-signals R`` and ``--falsifier-iterations I`` make the
+certificate (and the validation) hold against the adversary family, not only the best response.
 """
 
 from __future__ import annotations
@@ -35,11 +37,19 @@ def main(argv=None) -> int:
     p.add_argument("--robust-k", type=int, default=0,
                    help="failures the confirming test may discard (scenario sampling-and-"
                         "discarding; N grows with k: 39,401 for 0, 213,280 for 100)")
+    p.add_argument("--random-signals", type=int, default=0,
+                   help="adversary family (systems with a disturbance): random bang-bang signals")
+    p.add_argument("--signal-period", type=float, default=0.1)
+    p.add_argument("--falsifier-iterations", type=int, default=0,
+                   help="adversary family: cross-entropy falsifier iterations per state")
+    p.add_argument("--falsifier-samples", type=int, default=8)
+    p.add_argument("--falsifier-pieces", type=int, default=5)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from safety_filter.trust.certificate import training_state, write_json_atomic
     from safety_filter.trust.signing import load_private_key
     from safety_filter.verification.result import write_certificate
+    from safety_filter.verification.rollout import RolloutConfig
     from safety_filter.verification.validate import validate
     from safety_filter.verification.verify import verify
     from training.io import load_value_function, save_value_function
@@ -47,7 +57,12 @@ def main(argv=None) -> int:
     key = load_private_key(args.key)
     vf = load_value_function(args.source)
     t0 = time.perf_counter()
-    result = verify(vf, 1e-3, 1e-16, 0, progress=False, robust_k=args.robust_k)
+    config = RolloutConfig(random_signals=args.random_signals, signal_period=args.signal_period,
+                           falsifier_iterations=args.falsifier_iterations,
+                           falsifier_samples=args.falsifier_samples,
+                           falsifier_pieces=args.falsifier_pieces)
+    result = verify(vf, 1e-3, 1e-16, 0, progress=False, robust_k=args.robust_k,
+                    rollout_config=config)
     verify_s = time.perf_counter() - t0
     print(result.summary())
     if not result.certified:
@@ -78,6 +93,7 @@ def main(argv=None) -> int:
     learned = float(((v > 0) if avoid else (v < 0)).float().mean())
     certified = float(((v > result.delta) if avoid else (v < result.delta)).float().mean())
     record = {"name": args.name, "source": str(args.source), "delta": result.delta,
+              "adversary": result.adversary,
               "iterations": result.iterations, "verify_s": verify_s, "validate_s": validate_s,
               "validation": report.to_dict(), "learned_volume": learned,
               "certified_volume": certified, "kept": certified / learned if learned else None}
