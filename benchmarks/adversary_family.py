@@ -57,7 +57,8 @@ def _perturb(vf, scale: float, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in out.net.parameters():
-            p.add_(scale * p.std() * torch.randn(p.shape, generator=g, dtype=p.dtype))
+            spread = p.std(correction=0) if p.numel() > 1 else p.abs().mean()
+            p.add_(scale * spread * torch.randn(p.shape, generator=g, dtype=p.dtype))
     return out
 
 

@@ -1,0 +1,118 @@
+"""Behind the filter under a disturbance: thousands of episodes from certified starts, against
+each kind of adversary, filtered and not.
+
+For each row, the native vector env with ``--episodes`` rows starts every row in the certified
+set (:func:`safety_filter.integrations.starts.sample_certified_starts`), runs the row's first
+episode under a greedy agent that ignores the adversary, bare and behind
+:class:`~safety_filter.VectorSafetyFilterWrapper` at its defaults (the derived margin; the
+look-ahead passes only for the worst corner of the disturbance box), once per disturbance:
+
+* ``random``: the env's seeded piecewise-constant uniform signal;
+* ``value``: the best response to the row's own value network (``disturbance="adversarial"``);
+* ``grid``: the best response to the game grid's value, the optimal adversary up to the grid.
+
+The same runs from the task's own starts (``task_*`` keys; the pursuer ahead and closing, the
+obstacle straight ahead) split the failures by whether the start lies in the certified set
+(``failures_in``): the filter promises nothing from outside it.
+
+Rows: ``windy-car`` (the shipped ``dubins3d-avoid-wind`` model and certificate, the demo's greedy
+agent that steers at the goal behind the obstacle, grid ``runs/d3a-wind-gt101.npz`` made by
+``hjr ground-truth dubins3d-avoid-wind --grid 101``); ``air3d`` (``runs/air3d`` with the
+certificate ``runs/air3d-cert.json`` from ``hjr verify runs/air3d --out runs/air3d-cert.json``,
+an evader that steers at its waypoint, grid ``runs/air3d-gt101.npz``).
+
+    python benchmarks/disturbance_filter_demo.py --rows windy-car air3d   # bench-results/...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _output import add_out_argument  # noqa: E402
+
+
+def _evader(obs: np.ndarray) -> np.ndarray:
+    """Air3D: steer at the waypoint (``obs[:, 3:5]``, the evader's frame), ignore the pursuer."""
+    o = np.asarray(obs, dtype=np.float64)
+    return np.clip(3.0 * np.arctan2(o[:, 4], o[:, 3]), -1.0, 1.0)[:, None].astype(np.float32)
+
+
+def _row(name: str):
+    from safety_filter.trust.shipped import load_verified
+    from safety_filter.verification.result import read_certificate
+    from training.io import load_value_function
+
+    if name == "windy-car":
+        vf, cert = load_verified("dubins3d-avoid-wind")
+        return vf, cert, "hj_envs/Dubins3DAvoidWind-v0", "runs/d3a-wind-gt101.npz", None
+    vf = load_value_function(ROOT / "runs/air3d/model.json")
+    cert = read_certificate(ROOT / "runs/air3d-cert.json", vf)
+    return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rows", nargs="+", default=["windy-car", "air3d"],
+                   choices=["windy-car", "air3d"])
+    p.add_argument("--episodes", type=int, default=4096)
+    p.add_argument("--seed", type=int, default=0)
+    add_out_argument(p, "disturbance_filter_demo.json", merges=True)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+
+    import hj_envs  # noqa: F401  (registers the env ids)
+    from hj_envs.ground_truth import load_ground_truth
+    from safety_filter import VectorSafetyFilterWrapper
+    from safety_filter.integrations.starts import in_certified_set, sample_certified_starts
+    from safety_filter.integrations.vector import run_first_episodes, vector_pursuit_policy
+
+    out_path = Path(args.out)
+    out = json.loads(out_path.read_text()) if out_path.is_file() else {"rows": {}}
+    for name in args.rows:
+        vf, cert, env_id, grid_path, agent = _row(name)
+        grid = load_ground_truth(ROOT / grid_path)
+        starts = sample_certified_starts(vf, cert, args.episodes, args.seed)
+        rec = {"env_id": env_id, "episodes": args.episodes, "delta": float(cert["delta"])}
+        for kind, kw in (("random", {"disturbance": "random"}),
+                         ("value", {"disturbance": "adversarial",
+                                    "disturbance_value_function": vf}),
+                         ("grid", {"disturbance": "adversarial",
+                                   "disturbance_value_function": grid})):
+            for filtered in (False, True):
+                env = gym.make_vec(env_id, num_envs=args.episodes,
+                                   vectorization_mode="vector_entry_point", **kw)
+                if filtered:
+                    env = VectorSafetyFilterWrapper(env, vf, cert)
+                policy = agent or vector_pursuit_policy(env)
+                for where, options in (("", {"state": starts}), ("task_", None)):
+                    t0 = time.perf_counter()
+                    res = run_first_episodes(env, policy, args.seed, options,
+                                             lambda s, vf=vf, cert=cert: in_certified_set(vf, cert, s))
+                    key = f"{where}{kind}_{'filtered' if filtered else 'unfiltered'}"
+                    rec[key] = {k: res.get(k) for k in ("failures", "successes", "episodes",
+                                                        "interventions", "starts_in",
+                                                        "failures_in", "failures_out")}
+                    rec[key].update(seconds=round(time.perf_counter() - t0, 2),
+                                    margin=getattr(env, "margin", None))
+                    print(f"{name} {key}: {res['failures']} failures ({res['failures_in']} from "
+                          f"{res['starts_in']} certified starts), {res['successes']} successes "
+                          f"of {res['episodes']} ({rec[key]['seconds']} s)", flush=True)
+        out["rows"][name] = rec
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_text(json.dumps(out, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
