@@ -27,7 +27,7 @@ from pathlib import Path
 from hjr.commands import add_command
 from hjr.errors import CLIError
 
-AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision")
+AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind")
 REACH_MODELS = ("rocket-landing", "dubins3d-reach")
 DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
@@ -81,8 +81,14 @@ def filtered_env(args: argparse.Namespace, env_id: str, vf, certificate):
 
     from safety_filter.integrations.wrapper import SafetyFilterWrapper
 
-    return SafetyFilterWrapper(gym.make(env_id), vf, certificate, margin=args.margin,
-                               band=None if args.band else False, plan_check=args.plan_check)
+    return SafetyFilterWrapper(gym.make(env_id, **_env_kwargs(args)), vf, certificate,
+                               margin=args.margin, band=None if args.band else False,
+                               plan_check=args.plan_check)
+
+
+def _env_kwargs(args: argparse.Namespace) -> dict:
+    """``gym.make`` arguments: ``--disturbance`` when given (the env's default otherwise)."""
+    return {} if args.disturbance is None else {"disturbance": args.disturbance}
 
 
 def _print_margin(safe_env) -> None:
@@ -106,13 +112,15 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
 
     from safety_filter.evaluation.demo import plot_demo, pursuit_policy, run_episodes
 
-    raw_env = gym.make(env_id)
+    raw_env = gym.make(env_id, **_env_kwargs(args))
     policy = pursuit_policy(raw_env)
     raw = run_episodes(raw_env, policy, args.episodes, args.seed)
     safe_env = filtered_env(args, env_id, vf, certificate)
     band = safe_env.band_delta is not None
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
-    print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}..")
+    dist = raw_env.unwrapped.disturbance
+    print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}.."
+          + ("" if dist is None else f", disturbance {dist.describe()}"))
     print(f"certified level delta = {certificate['delta']:+.4f}  "
           f"({certificate.get('guarantee', '')})")
     if band:
@@ -215,6 +223,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="dubins3d-avoid", choices=DEMO_MODELS,
                    help="shipped verified model (and its env); default dubins3d-avoid")
+    p.add_argument("--disturbance", default=None, choices=("none", "random", "adversarial"),
+                   help="models with a disturbance input (dubins3d-avoid-wind): the env's "
+                        "disturbance (default the env's own: random; adversarial: the best "
+                        "response to the shipped model)")
     p.add_argument("--agent", default=None, choices=("random", "zero"),
                    help="reach models: the agent behind the filter, random (uniform actions in "
                         "[-1, 1]^m, seeded; default) or zero (do nothing)")
