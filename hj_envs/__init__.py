@@ -6,7 +6,8 @@ Importing the package registers the env ids ``hj_envs/Dubins3DAvoid-v0``,
 
 from hj_envs.cpu import reproducible_matmul
 
-reproducible_matmul()  # before the first matmul: MKL's results then do not depend on threads
+reproducible_matmul()  # before the first matmul: MKL's strict mode (results independent of the
+#                        thread count) and no dynamic threads (hj_envs.cpu)
 
 from hj_envs.envs import ENV_PRESETS, ReachabilityEnv, ReachabilityVectorEnv, register_envs
 from hj_envs.integrators import euler_step, rk4_step, step, step_tensor

@@ -18,20 +18,56 @@ thread count (measured here: no loss of speed); with the ordered reductions of
 :mod:`training.losses` a training run then gives bit-identical weights with 1 or 2 threads, and a
 run resumed with another ``--threads`` matches an uninterrupted one. It takes effect only if MKL
 has not run a gemm yet in the process (and an explicit ``MKL_CBWR`` is left as it is).
+
+MKL promises that much only under conditions (oneMKL developer guide, "Reproducibility
+Conditions"): strict mode covers gemm (and symm, hemm, trsm) on its AVX2 and AVX-512 code paths
+only (:func:`strict_matmul` says whether this process asked for such a path), and everything else
+is reproducible only with a fixed number of threads, ``MKL_DYNAMIC`` and ``OMP_DYNAMIC`` false. MKL's
+dynamic mode is on by default and only ``torch.set_num_threads`` turns it off, so
+:func:`reproducible_matmul` also sets ``MKL_DYNAMIC=FALSE`` (unless given) and :func:`set_threads`
+always calls ``torch.set_num_threads`` the first time, even when the count is torch's default
+already. (Before, ``set_threads(2)`` on a 2-core machine skipped that call, and that one process of
+a run ran with MKL's dynamic threads: ``MKL_VERBOSE=1`` printed ``Dyn:1`` for it, ``Dyn:0`` for
+the 1-thread processes it was compared with.)
+
+The Python entry points (``verify``, ``validate``, ``audit``, ``train``, ``certify_episodes``,
+``refine``, ``certify_final``) choose their threads the way the CLI does (:func:`with_threads`:
+the call runs under :func:`use_threads`, which restores the caller's torch thread count
+afterwards). Their ``threads`` argument: a positive number is taken as it is, ``0`` is auto, and
+``None`` (the default) is auto too, except that it keeps the current count inside another such
+call (one choice for a whole refinement) and after this process chose a count with
+:func:`set_threads` (the CLI's ``--threads``, or a script's or the test suite's own choice).
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import inspect
 import os
 import time
+from collections.abc import Callable, Iterator
 
 __all__ = ["auto_threads", "available_cores", "idle_cores", "reproducible_matmul",
-           "resolve_threads", "set_threads"]
+           "resolve_threads", "set_threads", "strict_matmul", "use_threads", "with_threads"]
+
+_pinned = False  # torch.set_num_threads has been called from here in this process
+_chosen = False  # set_threads was called: threads=None keeps torch's count
+_depth = 0  # use_threads blocks open now: threads=None inside one keeps its count
 
 
 def reproducible_matmul() -> None:
-    """Ask MKL for thread-count-independent results (see the module docstring)."""
+    """Ask MKL for thread-count-independent results and a fixed thread count (module docstring)."""
     os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+    os.environ.setdefault("MKL_DYNAMIC", "FALSE")
+
+
+def strict_matmul() -> bool:
+    """Whether this process asked MKL for strict reproducibility on a code path that has it
+    (``MKL_CBWR`` with ``STRICT`` and the branch ``AUTO``, ``AVX2`` or ``AVX512...``): then gemm
+    gives the same bits with any thread count; otherwise only with the same thread count."""
+    parts = [p.strip().upper() for p in os.environ.get("MKL_CBWR", "").split(",")]
+    return "STRICT" in parts and (parts[0] in ("AUTO", "AVX2") or parts[0].startswith("AVX512"))
 
 
 def available_cores() -> int:
@@ -81,20 +117,79 @@ def auto_threads(window_s: float = 0.2) -> int:
     return int(min(cores, max(1, round(idle))))
 
 
-def resolve_threads(threads: int | None) -> int:
-    """``threads`` if positive; ``0`` or None: :func:`auto_threads`. Negative: ``ValueError``."""
-    if threads is None or int(threads) == 0:
-        return auto_threads()
+def _check_threads(threads, what: str) -> int:
+    if isinstance(threads, bool) or int(threads) != threads:
+        raise ValueError(f"{what} must be an integer >= 0 (0: auto), got {threads!r}")
     if int(threads) < 0:
-        raise ValueError(f"threads must be >= 0 (0: auto), got {threads}")
+        raise ValueError(f"{what} must be >= 0 (0: auto), got {threads}")
     return int(threads)
 
 
-def set_threads(threads: int | None) -> int:
-    """Set torch's intra-op threads to :func:`resolve_threads` ``(threads)``; returns the count."""
+def resolve_threads(threads: int | None) -> int:
+    """``threads`` if positive; ``0`` or None: :func:`auto_threads`. Negative or not an integer:
+    ``ValueError``."""
+    n = 0 if threads is None else _check_threads(threads, "threads")
+    return auto_threads() if n == 0 else n
+
+
+def _apply(n: int) -> int:
+    """``torch.set_num_threads(n)`` unless already so; the first time in a process always (it also
+    turns MKL's dynamic threads off, see the module docstring)."""
+    global _pinned
     import torch
 
-    n = resolve_threads(threads)
-    if torch.get_num_threads() != n:
+    if not _pinned or torch.get_num_threads() != n:
         torch.set_num_threads(n)
+        _pinned = True
     return n
+
+
+def set_threads(threads: int | None) -> int:
+    """Set torch's intra-op threads to :func:`resolve_threads` ``(threads)`` for the rest of the
+    process (the CLI's ``--threads``); returns the count. Afterwards ``threads=None`` of the Python
+    entry points keeps this count instead of choosing again (module docstring)."""
+    global _chosen
+    n = _apply(resolve_threads(threads))
+    _chosen = True
+    return n
+
+
+@contextlib.contextmanager
+def use_threads(threads: int | None = None) -> Iterator[int]:
+    """``with use_threads(threads) as n:`` runs the block on ``n`` torch threads and restores the
+    caller's count afterwards, also when the block raises.
+
+    ``threads``: positive: that many; ``0``: :func:`auto_threads`; ``None``: the current count
+    inside another :func:`use_threads` block or after :func:`set_threads`, else auto.
+    """
+    global _depth
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is None and (_depth > 0 or _chosen):
+        n = _apply(before)
+    else:
+        n = _apply(resolve_threads(threads))
+    _depth += 1
+    try:
+        yield n
+    finally:
+        _depth -= 1
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+def with_threads(fn: Callable) -> Callable:
+    """Decorator of an entry point with a keyword-only parameter ``threads: int | None = None``:
+    each call runs under :func:`use_threads` ``(threads)`` (the function itself ignores it)."""
+    param = inspect.signature(fn).parameters.get("threads")
+    if param is None or param.kind is not inspect.Parameter.KEYWORD_ONLY:
+        raise TypeError(f"{fn.__qualname__} needs a keyword-only parameter threads")
+    default = param.default
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with use_threads(kwargs.get("threads", default)):
+            return fn(*args, **kwargs)
+
+    return run

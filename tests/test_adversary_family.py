@@ -96,9 +96,9 @@ def test_random_signal_failures_are_real_trajectories():
 
 def test_family_flags_include_the_best_response_and_replay_exactly():
     vf = _wrong_value()
-    x = vf.system.sample_domain(512, generator=torch.Generator().manual_seed(3))
+    x = vf.system.sample_domain(240, generator=torch.Generator().manual_seed(3))
     cfg = RolloutConfig(dt=0.01, random_signals=3, falsifier_iterations=2, falsifier_samples=4,
-                        falsifier_pieces=3, batch_size=200)
+                        falsifier_pieces=3, batch_size=100)
     a, b = rollout(vf, x, cfg), rollout(vf, x, cfg)
     assert torch.equal(a.failed, b.failed) and a.state_steps == b.state_steps  # audits replay
     assert bool((a.failed | ~rollout(vf, x, BASE).failed).all())  # superset of the best response

@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tolerances import value_tolerance
 
 import hj_envs  # noqa: F401  (registers the env ids)
 from safety_filter import SafetyFilterWrapper
@@ -99,7 +100,9 @@ def test_native_vec_env_matches_single_filtered_envs(avoid_model):
     """16 rows of NativeVecEnv against 16 single SafetyFilterWrapper envs with the same seeds and
     actions, across SB3 same-step resets: applied actions (what the env below received), filter
     flags, observations (the returned one is the reset observation after a done; the last one is
-    ``terminal_observation``), rewards and episode statistics agree."""
+    ``terminal_observation``), rewards and episode statistics agree exactly; the float32 look-ahead
+    values (batch 16 against batch 1: no BLAS promises the same bits) to ``value_tolerance``, 8
+    float32 ulps of the value scale (:mod:`tolerances`)."""
     vf, cert = avoid_model
     n, seed = 16, 7
     rec = _VecRecord(gym.make_vec(AVOID, num_envs=n, vectorization_mode="vector_entry_point"))
@@ -126,7 +129,8 @@ def test_native_vec_env_matches_single_filtered_envs(avoid_model):
             lengths[i] += 1
             assert np.array_equal(infos[i]["applied_action"], singles[i].received[-1])
             assert infos[i]["filter_active"] == inf["filter_active"]
-            assert infos[i]["lookahead_value"] == inf["lookahead_value"]
+            assert abs(infos[i]["lookahead_value"] - inf["lookahead_value"]) <= value_tolerance(
+                abs(inf["lookahead_value"]))
             assert FILTER_KEYS <= set(inf) and FILTER_KEYS <= set(infos[i])
             assert rew[i] == pytest.approx(r, abs=1e-6) and bool(dones[i]) == (te or tr)
             active_seen += inf["filter_active"]

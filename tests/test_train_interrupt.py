@@ -1,5 +1,15 @@
 """SIGINT and SIGTERM to a running ``hjr train`` leave a checkpoint at the interrupted step; a
-``--resume`` with another ``--threads`` ends at bit-identical weights to an uninterrupted run."""
+``--resume`` with another ``--threads`` ends at bit-identical weights to an uninterrupted run.
+
+Another thread count gives the same bits only where MKL's strict mode holds (``MKL_CBWR`` with
+``STRICT`` on an AVX2/AVX-512 code path, what ``hj_envs`` selects; :func:`hj_envs.cpu.strict_matmul`);
+under another forced code path (e.g. ``MKL_CBWR=SSE4_2``) MKL promises the bits only for the same
+thread count, and the interrupted run uses the reference's. Every process now runs with MKL's
+dynamic threads off (``hj_envs.cpu``). Before, the interrupted ``--threads 2`` process alone ran
+with them on (``set_threads`` skipped ``torch.set_num_threads``, 2 being torch's default on 2
+cores), outside MKL's reproducibility conditions: the one asymmetry found behind a once-seen
+failure of this test under load (weights differed; not reproduced in 12 runs under load here).
+"""
 
 import json
 import os
@@ -12,10 +22,14 @@ from pathlib import Path
 import pytest
 import safetensors.torch
 
+from hj_envs.cpu import strict_matmul
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["single-integrator", "--preset", "cpu", "--steps", "150", "--curriculum-steps", "80",
         "--pretrain-steps", "10", "--points", "40000", "--boundary-points", "64", "--width", "16",
         "--kink-points", "0", "--checkpoint-every", "1000", "--log-every", "5", "--no-progress"]
+#: threads of the interrupted run (the reference and the resume use 1)
+INTERRUPTED_THREADS = "2" if strict_matmul() else "1"
 
 
 def _hjr(args: list[str], **kw) -> subprocess.Popen:
@@ -48,7 +62,7 @@ def reference(tmp_path_factory) -> dict:
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_checkpoints_and_resume_is_bit_identical(tmp_path, reference, sig, code):
     out = tmp_path / "run"
-    p = _hjr(["train", *TINY, "--out", str(out), "--threads", "2"])
+    p = _hjr(["train", *TINY, "--out", str(out), "--threads", INTERRUPTED_THREADS])
     deadline = time.time() + 300
     while _logged_step(out) < 30 and p.poll() is None and time.time() < deadline:
         time.sleep(0.05)

@@ -76,6 +76,33 @@ def test_resume_is_bit_identical(tmp_path):
         full.value_function.fingerprint()
 
 
+def test_a_signal_between_the_checks_still_checkpoints(tmp_path, monkeypatch):
+    """The loop reads the stop flag once per step. A signal landing between a check for the
+    checkpoint and one for the stop (simulated: the flag reads unset at a step's first read and
+    set afterwards) stops at a step with its checkpoint, never without one."""
+    from training import loop
+
+    class _Racy(loop._StopOnSignal):
+        reads = 0
+
+        @property
+        def signal_name(self):
+            type(self).reads += 1
+            return "SIGINT" if type(self).reads >= 4 else None
+
+        @signal_name.setter
+        def signal_name(self, value):
+            pass
+
+    monkeypatch.setattr(loop, "_StopOnSignal", _Racy)
+    system = hj_envs.make_system("dubins3d-avoid")
+    cfg = TrainConfig(**dict(TINY, checkpoint_every=1000), parameterization="exact")
+    with pytest.raises(loop.TrainingInterrupted) as stop:
+        train(system, cfg, tmp_path / "run")
+    state = json.loads((tmp_path / "run" / "state.json").read_text())
+    assert state["step"] == stop.value.step  # the checkpoint of the step it stopped at
+
+
 _CHILD = """
 import sys, hj_envs
 from training import TrainConfig, train

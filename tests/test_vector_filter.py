@@ -2,6 +2,12 @@
 
 Test A: ``VectorSafetyFilterWrapper`` on ``B`` rows of the native vector env against ``B`` single
 ``SafetyFilterWrapper`` envs run with the same seeds and agent actions, across autoresets.
+
+The batched filter evaluates the network on ``B`` rows, the single wrapper on one: decisions
+(applied actions, active flags, backup taus, observations) must agree exactly, the float32
+look-ahead values to a few ulps (:mod:`tolerances`: no BLAS promises the same bits across batch
+sizes or CPUs). The same batch in the same process gives the same bits, and that is checked
+exactly.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tolerances import value_tolerance
 
 import hj_envs  # noqa: F401  (registers the env ids)
 from safety_filter import SafetyFilterWrapper
@@ -89,7 +96,7 @@ def run_pair(name, vf, cert, b=64, steps=300, seed=11, margin=0.0, vector_margin
     done = np.zeros(b, dtype=bool)
     rec = {"state_diff": 0.0, "value_diff": 0.0, "tau_diff": 0.0, "action_diff": 0.0,
            "resets": 0, "active": 0, "tau_mismatch": 0, "active_mismatch": 0, "obs_mismatch": 0,
-           "row_steps": 0,
+           "row_steps": 0, "value_scale": 0.0,
            "exact_states": True, "exact_values": True, "exact_actions": True}
     for _ in range(steps):
         actions = act(obs_v)
@@ -120,6 +127,7 @@ def run_pair(name, vf, cert, b=64, steps=300, seed=11, margin=0.0, vector_margin
             rec["exact_states"] &= bool(np.array_equal(st_v, st_s))
             dv = abs(float(info_v["lookahead_value"][i]) - inf["lookahead_value"])
             rec["value_diff"] = max(rec["value_diff"], dv)
+            rec["value_scale"] = max(rec["value_scale"], abs(inf["lookahead_value"]))
             rec["exact_values"] &= dv == 0.0
             if inf["filter_active"]:
                 dt_ = abs(float(info_v["backup_tau"][i]) - inf["backup_tau"])
@@ -138,16 +146,18 @@ def run_pair(name, vf, cert, b=64, steps=300, seed=11, margin=0.0, vector_margin
 
 @pytest.mark.parametrize("name", ["dubins3d-avoid", "dubins3d-reach"])
 def test_batched_filter_matches_single_wrapper(verified, name):
-    """64 rows x 300 steps across autoresets: applied actions, active flags, look-ahead values,
-    backup taus, observations, rewards and flags are bit-identical; the float64 states agree to
-    1e-12 (torch's float64 sin/cos, used by the vector env and the batched look-ahead, can differ
-    from Python's math in the last bit; observations are float32 and stay identical)."""
+    """64 rows x 300 steps across autoresets: applied actions, active flags, backup taus,
+    observations, rewards and flags are bit-identical; the float32 look-ahead values (batch 64
+    against batch 1) agree to ``value_tolerance`` (8 float32 ulps of the value scale, see
+    :mod:`tolerances`); the float64 states agree to 1e-12 (torch's float64 sin/cos, used by the
+    vector env and the batched look-ahead, can differ from Python's math in the last bit;
+    observations are float32 and stay identical)."""
     vf, cert = verified(name)
     rec, _, _ = run_pair(name, vf, cert)
     assert rec["resets"] > 20 and rec["active"] > 100, rec  # resets crossed, the filter acted
     assert rec["active_mismatch"] == 0 and rec["obs_mismatch"] == 0, rec
     assert rec["exact_actions"] and rec["action_diff"] == 0.0, rec
-    assert rec["exact_values"] and rec["value_diff"] == 0.0, rec
+    assert rec["value_diff"] <= value_tolerance(rec["value_scale"]), rec
     assert rec["tau_diff"] == 0.0 and rec["tau_mismatch"] == 0, rec
     assert rec["state_diff"] <= 1e-12, rec
 
@@ -177,7 +187,9 @@ def test_comparison_detects_a_different_filter(verified):
 
 def test_core_on_given_states_matches_wrapper(verified):
     """The core on a batch of arbitrary states, with and without a running plan, against the
-    single wrapper stepped from each state (its plan set to the same elapsed time)."""
+    single wrapper stepped from each state (its plan set to the same elapsed time): decisions
+    exact, look-ahead values (batch 128 against batch 1) to ``value_tolerance``; the same batch
+    filtered again in this process gives the same bits."""
     vf, cert = verified("dubins3d-avoid")
     env = SafetyFilterWrapper(_Record(gym.make(IDS["dubins3d-avoid"])), vf, cert, margin=0.01)
     core = SafetyFilter.for_env(env, vf, cert, margin=0.01)
@@ -189,12 +201,18 @@ def test_core_on_given_states_matches_wrapper(verified):
     elapsed = np.where(rng.random(b) < 0.5, np.nan, rng.uniform(0, 1.2, b))
     applied, info = core.filter(torch.as_tensor(x), torch.as_tensor(a), None,
                                 torch.as_tensor(elapsed))
+    again, info2 = core.filter(torch.as_tensor(x), torch.as_tensor(a), None,
+                               torch.as_tensor(elapsed))
+    assert torch.equal(again, applied)  # same batch, same process: the same bits
+    for f in ("active", "lookahead_value", "backup_tau", "plan_elapsed"):
+        torch.testing.assert_close(getattr(info2, f), getattr(info, f), rtol=0, atol=0, equal_nan=True)
+    tol = value_tolerance(float(info.lookahead_value.abs().max()))
     for i in range(b):
         env.reset(options={"state": x[i]})
         env._backup_elapsed = None if np.isnan(elapsed[i]) else float(elapsed[i])
         _, _, _, _, inf = env.step(a[i])
         assert bool(info.active[i]) == inf["filter_active"]
-        assert float(info.lookahead_value[i]) == inf["lookahead_value"]
+        assert abs(float(info.lookahead_value[i]) - inf["lookahead_value"]) <= tol
         assert np.array_equal(applied[i].numpy(), env.env.last_action)
         if inf["filter_active"]:
             assert float(info.backup_tau[i]) == inf["backup_tau"]

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-from hj_envs.cpu import set_threads
+from hj_envs.cpu import use_threads
 from hj_envs.fileio import atomic_write_json
 from hj_envs.system import ControlAffineSystem
 from training.checkpoint import TrainState, load_train_state, save_train_state
@@ -194,6 +194,8 @@ def train(
     resume: bool = False,
     max_steps: int | None = None,
     handle_signals: bool = True,
+    *,
+    threads: int | None = None,
 ) -> TrainResult:
     """Train a DeepReach value function for ``system``.
 
@@ -206,6 +208,9 @@ def train(
         max_steps: stop (with a checkpoint) after this many total steps, e.g. to split a run.
         handle_signals: stop on SIGINT/SIGTERM with a checkpoint at the current step (see the
             module docstring); only in the main thread.
+        threads: torch CPU threads (default ``config.threads``); ``None``/``0`` choose as
+            ``hjr train`` does, the cores idle at the start (:func:`hj_envs.cpu.use_threads`). The
+            caller's count is restored afterwards.
 
     Returns:
         :class:`TrainResult` (the trained value function and where it was written).
@@ -219,9 +224,15 @@ def train(
         raise TypeError(f"system must be a ControlAffineSystem, got {type(system).__name__}")
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+    with use_threads(threads if threads is not None else (config.threads or None)):
+        return _train(system, config, out_dir, resume, max_steps, handle_signals)
+
+
+def _train(system: ControlAffineSystem, config: TrainConfig, out_dir, resume: bool,
+           max_steps: int | None, handle_signals: bool) -> TrainResult:
+    """:func:`train` on the threads it chose."""
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{system.name}-{system.mode}"
     out.mkdir(parents=True, exist_ok=True)
-    set_threads(config.threads)
     device = torch.device(config.device)
     cfg_dict, spec = config.to_dict(), system.spec()
 
@@ -306,7 +317,8 @@ def train(
                             system, xk, vk, gxk, gtk, config.loss_norm)
                 if batch.x0 is not None:
                     x0 = batch.x0.to(device)
-                    v0 = vf.value(x0, torch.zeros(x0.shape[0], device=device, dtype=x0.dtype))
+                    v0 = vf.value(x0, torch.zeros(x0.shape[0], device=device, dtype=x0.dtype),
+                                  grad=True)
                     terms["boundary"] = boundary_loss(v0, system.target(x0), config.loss_norm)
                 _check_finite(step, terms, out)
                 optim.zero_grad(set_to_none=True)
@@ -358,12 +370,15 @@ def train(
                     if done % 10 == 0:
                         bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()
                                          if v is not None}, refresh=False)
+                # read the flag once: a signal between a check for the checkpoint and one for
+                # the stop would stop without a checkpoint at this step
+                stop = stopper.signal_name
                 if done % config.checkpoint_every == 0 or done == total or \
                         (config.snapshot_every and done % config.snapshot_every == 0) or \
-                        stopper.signal_name is not None:
+                        stop is not None:
                     checkpoint(done)
-                if stopper.signal_name is not None and done < total:
-                    raise TrainingInterrupted(done, out, stopper.signal_name)
+                if stop is not None and done < total:
+                    raise TrainingInterrupted(done, out, stop)
     finally:
         log_fh.close()
         if tb is not None:

@@ -53,7 +53,7 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
-from hj_envs.cpu import set_threads
+from hj_envs.cpu import use_threads
 from hj_envs.fileio import atomic_write_bytes, atomic_write_json
 from training.io import load_value_function, save_value_function
 from training.losses import hjb_residual, reduce, rollout_bound_loss
@@ -296,13 +296,13 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
         loss = pde
         if vf.parameterization != "exact":  # the terminal condition V(x, 0) = l(x) is not built in
             x0 = xs[0][: max(1, config.points // 4)]
-            v0 = vf.value(x0.to(device), torch.zeros(x0.shape[0], device=device))
+            v0 = vf.value(x0.to(device), torch.zeros(x0.shape[0], device=device), grad=True)
             loss = loss + config.boundary_weight * reduce(v0 - system.target(x0.to(device)),
                                                           config.loss_norm)
         sup = None
         if n_sup and pooled:  # one pool, one mean
             idx = torch.randint(sup_x.shape[0], (n_sup,), generator=g)
-            vs = vf.value(sup_x[idx].to(device), sup_t[idx].to(device))
+            vs = vf.value(sup_x[idx].to(device), sup_t[idx].to(device), grad=True)
             sup = rollout_bound_loss(system.mode, vs, sup_c[idx].to(device), config.loss_norm)
             loss = pde + config.supervision_weight * sup
         elif n_sup:  # balanced: half the rows from each class, one mean per class
@@ -312,7 +312,7 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
                 if px.shape[0] == 0 or w == 0:
                     continue
                 idx = torch.randint(px.shape[0], (max(1, n_sup // 2),), generator=g)
-                vs = vf.value(px[idx].to(device), pt[idx].to(device))
+                vs = vf.value(px[idx].to(device), pt[idx].to(device), grad=True)
                 sup = sup + w * rollout_bound_loss(system.mode, vs, pc[idx].to(device),
                                                    config.loss_norm)
             loss = pde + sup
@@ -344,6 +344,8 @@ def refine(
     config: RefineConfig | None = None,
     resume: bool = False,
     max_rounds: int | None = None,
+    *,
+    threads: int | None = None,
 ) -> RefineResult:
     """Refine ``vf`` in place, guided by ``evaluate`` (module docstring); return the best model.
 
@@ -358,6 +360,9 @@ def refine(
             that stopped goes on when resumed with a larger ``patience`` or more ``rounds``.
         max_rounds: stop after this many training rounds in all (a checkpoint stays), e.g. to
             split a long run into pieces; ``None``: ``config.rounds``.
+        threads: torch CPU threads of the whole run, ``evaluate`` included (default
+            ``config.threads``); ``None``/``0`` choose as ``hjr refine`` does, the cores idle at
+            the start (:func:`hj_envs.cpu.use_threads`). The caller's count is restored afterwards.
 
     Returns:
         :class:`RefineResult` with the best model loaded.
@@ -365,9 +370,16 @@ def refine(
     config = config or RefineConfig()
     if not isinstance(vf, NeuralValueFunction):
         raise TypeError(f"refine needs a NeuralValueFunction, got {type(vf).__name__}")
+    with use_threads(threads if threads is not None else (config.threads or None)):
+        return _refine(vf, evaluate, out_dir, config, resume, max_rounds)
+
+
+def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, int], RoundEvaluation],
+            out_dir: str | os.PathLike, config: RefineConfig, resume: bool,
+            max_rounds: int | None) -> RefineResult:
+    """:func:`refine` on the threads it chose."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    set_threads(config.threads)
     system = vf.system
     spec = system.spec()
     state_path = out / STATE_FILE

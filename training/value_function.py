@@ -249,8 +249,11 @@ class NeuralValueFunction(ValueFunction):
         return lx + (tau * a * n if self.parameterization == "exact" else a * n)
 
     # ------------------------------------------------------------------ public API
-    def value(self, x: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
-        """``V(x, tau)``: ``[B, n], float | [B] -> [B]`` (on ``x``'s device and dtype)."""
+    # value(x, tau, grad=None) is ValueFunction.value: tensors or NumPy, one state or a batch, no
+    # autograd graph unless asked (hj_envs.value); it calls _value on a tensor [B, n].
+    def _value(self, x: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
+        """``V(x, tau)``: ``[B, n], float | [B] -> [B]`` (on ``x``'s device and dtype), in the
+        current grad mode (under autograd differentiable in ``x``, ``tau`` and the weights)."""
         xd, t = self._inputs(x, tau)
         n = self.net(self.features(xd, t)).squeeze(-1)
         return self._output(n, xd, t).to(device=x.device, dtype=x.dtype)
@@ -299,14 +302,15 @@ class NeuralValueFunction(ValueFunction):
 
         Equals the gradient up to ``O(h^2)`` where ``V`` is smooth; at the apex of a kink it gives
         the average slope (0 at the tip of a cone), i.e. approximately the minimal-norm element of
-        the subdifferential, which is what the viscosity condition tests there.
+        the subdifferential, which is what the viscosity condition tests there. Differentiable
+        under autograd (the kink term of the training loss).
         """
         cols = []
         for i in range(x.shape[1]):
             step = h * (self._hi[i] - self._lo[i]) / 2
             e = torch.zeros_like(x)
             e[:, i] = step
-            cols.append((self.value(x + e, tau) - self.value(x - e, tau)) / (2 * step))
+            cols.append((self._value(x + e, tau) - self._value(x - e, tau)) / (2 * step))
         return torch.stack(cols, dim=-1)
 
     def value_and_gradient(

@@ -168,8 +168,9 @@ class GridValueFunction(ValueFunction):
         return list(reversed(strides))  # spatial strides; the slice stride is prod(shape)
 
     # ------------------------------------------------------------------ the contract
-    def value(self, x: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
-        """``V(x, tau)``: ``[B, n]``, float or ``[B]`` -> ``[B]`` (x's device and dtype)."""
+    def _value(self, x: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
+        """``V(x, tau)``: ``[B, n]``, float or ``[B]`` -> ``[B]`` (x's device and dtype; no graph:
+        the grid is data). ``value`` (inherited) also takes NumPy and one state."""
         return self._evaluate(x, tau, gradient=False)[0]
 
     def value_and_gradient(self, x: torch.Tensor, tau: float | torch.Tensor):

@@ -5,11 +5,18 @@
 
 First the certificate's integrity (an edited field is named), its signature (against
 ``--public-key``; for shipped certificates the project's key) and its binding to ``MODEL``; then
-the recorded run (seed, N, k, M, shard size, rollout settings, dtype, device) is repeated and
-the status and every iteration's sample and failure count must agree exactly, and delta-hat and
-every level exactly or (without ``--exact``) up to float32 rounding, which the output reports
-(another CPU's kernels round the network's last digits differently). Exit 0 when everything agrees,
-1 when the re-run differs, 2 when the certificate is refused.
+the recorded run (seed, N, k, M, shard size, rollout settings, dtype, device) is repeated.
+
+On any machine, the status, N and every iteration's sample and failure count (and the dt check's
+flag counts) must agree exactly, and delta-hat and every level up to float32 rounding:
+|a - b| <= 1e-5 (1 + |a|), reported as "passed up to float rounding" with the largest difference.
+Levels are float32 network values, and another CPU type or MKL code path (MKL_CBWR) rounds their
+last bits differently; no BLAS promises the same bits there.
+
+--exact also demands delta-hat and every level bit for bit: what the same kernels reproduce (the
+issuing machine, or the same CPU family, MKL version and code path).
+
+Exit 0 when everything agrees, 1 when the re-run differs, 2 when the certificate is refused.
 """
 
 from __future__ import annotations
@@ -66,7 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-rerun", action="store_true",
                    help="only check integrity, signature and binding")
     p.add_argument("--exact", action="store_true",
-                   help="require bit-identical levels (the issuing machine's arithmetic)")
+                   help="require bit-identical levels too (the same kernels: the issuing "
+                        "machine's CPU family and MKL code path); default: counts exactly, levels "
+                        "to 1e-5 (1 + |level|)")
     p.add_argument("--device", default="cpu", help="torch device of the re-run (default cpu)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: auto)")
     add_progress_arguments(p)

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from hj_envs.cpu import with_threads
 from safety_filter.verification.scenario import _check_unit, clopper_pearson_upper, exact_sample_count
 
 __all__ = ["EpisodeCertificate", "EpisodeStats", "certify_episodes", "episode_succeeded",
@@ -130,15 +131,18 @@ class EpisodeCertificate:
         return {**asdict(self), "guarantee": self.guarantee}
 
 
+@with_threads
 def certify_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray],
                      epsilon: float | None = None, beta: float = 1e-6, seed: int = 0, *,
                      episodes: int | None = None, max_steps: int = 100_000,
-                     progress: bool = True) -> EpisodeCertificate:
+                     progress: bool = True, threads: int | None = None) -> EpisodeCertificate:
     """Bound the episode failure probability of ``policy`` in ``env`` (module docstring).
 
     Give ``epsilon`` (then ``N = exact_sample_count(epsilon, beta)``) or ``episodes`` (then the
     bound is whatever ``N`` episodes support). ``max_steps`` guards envs without a time limit: an
-    episode still running after that many steps raises ``RuntimeError``.
+    episode still running after that many steps raises ``RuntimeError``. ``threads``: torch CPU
+    threads of the filter and policy inside, chosen as the CLI does (``None`` or ``0``: the cores
+    idle now; :func:`hj_envs.cpu.use_threads`); the caller's count is restored afterwards.
     """
     beta = _check_unit("beta", beta)
     if epsilon is None and episodes is None:

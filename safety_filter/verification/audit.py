@@ -2,17 +2,32 @@
 
 A certificate stores everything that makes its run deterministic: seed, N (and how it was sized),
 k, M, shard size, rollout settings, dt-check size, dtype and device. :func:`audit` rebuilds those
-arguments (:func:`verify_arguments`), runs :func:`safety_filter.verification.verify.verify` again on the
-model,
-and compares delta-hat, the status and every iteration's level, sample count and failure count
-(and the dt check's flags).
+arguments (:func:`verify_arguments`), runs :func:`safety_filter.verification.verify.verify` again on
+the model, and compares delta-hat, the status and every iteration's level, sample count and
+failure count (and the dt check's flags).
 
-Counts (samples, failures, the status) must agree exactly. Levels and delta-hat are float32 values
-of the network at the failing states: on the issuing machine's arithmetic they reproduce bit for
-bit, but another CPU kernel (another CPU type, or MKL's reproducible mode, which ``hj_envs``
-selects, against a certificate issued without it) rounds differently in the last digits. An audit
-whose counts all agree and whose levels differ by at most ``rtol * (1 + |level|)`` therefore passes
-as *reproduced up to float rounding* and says by how much; ``exact=True`` requires the bits.
+What the default audit checks, on any machine:
+
+* the decisions, exactly: the status, ``N``, the number of iterations, every iteration's sample and
+  failure count, the final failure count and the dt check's three flag counts. A count is a sum of
+  yes/no outcomes of seeded rollouts, so on any CPU it is the same unless the run itself differs
+  (another model, seed, setting or code).
+* the levels (every iteration's level and delta-hat), up to float32 rounding:
+  ``|a - b| <= rtol * (1 + |a|)`` with ``rtol = LEVEL_RTOL = 1e-5``. A level is a float32 network
+  value ``V(x, T) = l(x) + T a N(x)`` at a sampled state. No BLAS promises the same bits across
+  CPU types, MKL code paths (``MKL_CBWR``; ``hj_envs`` selects ``AUTO,STRICT``) or batch sizes, and
+  another kernel rounds the terms ``l`` and ``a N`` in their last bits; those terms can be an
+  order of magnitude larger than the level (the rocket: ``|l|`` up to ~130 against levels near
+  -9), so a few of their ulps are up to ~3e-6 relative to ``1 + |level|``; ``1e-5`` (84 ulps of
+  1) leaves room above that (another model is refused before the re-run: the certificate binds
+  the weights' sha256). Such an audit passes as *reproduced up to float rounding* and reports
+  the largest difference. Measured on an AMD EPYC (AVX2) against the shipped certificates: at
+  most 3.0e-8 (both Dubins3D models), 6.0e-8 (the 9-D model) and 3.05e-5 (the rocket, levels
+  near -9: 3.0e-6 relative to ``1 + |level|``), every count exact.
+
+``exact=True`` (``hjr audit --exact``) also demands every level and delta-hat bit for bit: what
+the same kernels give, i.e. the issuing machine (or one of the same CPU family, MKL version and
+code path). Thread counts do not matter where MKL's strict mode holds (:mod:`hj_envs.cpu`).
 """
 
 from __future__ import annotations
@@ -21,7 +36,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["AuditReport", "audit", "verify_arguments"]
+__all__ = ["LEVEL_RTOL", "AuditReport", "audit", "verify_arguments"]
+
+#: levels and delta-hat may differ by ``LEVEL_RTOL * (1 + |level|)`` (module docstring)
+LEVEL_RTOL = 1e-5
 
 
 @dataclass
@@ -86,16 +104,17 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def audit(cert: dict, vf, progress: bool = False, executor: str = "local", exact: bool = False,
-          rtol: float = 1e-5) -> AuditReport:
+          rtol: float = LEVEL_RTOL, *, threads: int | None = None) -> AuditReport:
     """Re-run ``cert``'s verification on ``vf`` (which it must be bound to) and compare (see the
-    module docstring for ``exact`` and ``rtol``)."""
+    module docstring for ``exact`` and ``rtol``); ``threads``: as in
+    :func:`~safety_filter.verification.verify.verify`."""
     from safety_filter.trust.certificate import check_binding, decode
     from safety_filter.verification.verify import verify
 
     cert = decode(dict(cert))
     check_binding(cert, vf)
     kw = verify_arguments(cert)
-    res = verify(vf, progress=progress, executor=executor, **kw)
+    res = verify(vf, progress=progress, executor=executor, threads=threads, **kw)
     diffs: list[str] = []
     rounding: list[str] = []
     worst = 0.0

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hj_envs.cpu import with_threads
 from safety_filter.verification.result import VerificationResult
 from safety_filter.verification.rollout import RolloutConfig, rollout
 from safety_filter.verification.sampling import _values, check_value_function, derive_seed, level_mask
@@ -191,15 +192,19 @@ def _fit_predictor(x: torch.Tensor, cost: torch.Tensor, system, seed: int, hidde
                    "cost_std": float(sd)}
 
 
+@with_threads
 def refined_verify(vf, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0, *,
                    bins: int = 10, n_train: int = 20_000, hidden: int = 64, layers: int = 2,
                    epochs: int = 400, lr: float = 1e-2, target: str = "error",
                    uniform: VerificationResult | None = None,
                    volume_samples: int = 200_000, rollout_config: RolloutConfig | None = None,
                    device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
-                   progress: bool = True, **verify_kwargs) -> RefinedResult:
+                   progress: bool = True, threads: int | None = None,
+                   **verify_kwargs) -> RefinedResult:
     """Refined correction (see the module docstring); ``verify_kwargs`` go to every
-    :func:`~safety_filter.verification.verify.verify` call (e.g. ``n_samples``, ``exact_n``, ``executor``)."""
+    :func:`~safety_filter.verification.verify.verify` call (e.g. ``n_samples``, ``exact_n``, ``executor``).
+    ``threads``: torch CPU threads of the whole run, chosen once as the CLI does (``None`` or ``0``:
+    the cores idle now; :func:`hj_envs.cpu.use_threads`)."""
     check_value_function(vf)
     if isinstance(bins, bool) or int(bins) < 1:
         raise ValueError(f"bins must be an integer >= 1, got {bins!r}")

@@ -24,6 +24,7 @@ import time
 
 import torch
 
+from hj_envs.cpu import with_threads
 from safety_filter.verification.rollout import DomainBox, RolloutConfig, _policy_step, rollout
 from safety_filter.verification.sampling import (
     EmptyLevelSetError,
@@ -197,9 +198,10 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
     return evaluate
 
 
+@with_threads
 def certify_final(refined, epsilon: float = 1e-3, beta: float = 1e-16, seed: int = 0,
                   rollout_config: RolloutConfig | None = None, volume_samples: int = 200_000,
-                  progress: bool = False, candidates: int = 3):
+                  progress: bool = False, candidates: int = 3, *, threads: int | None = None):
     """Certify a refinement run's result at the requested setting, never worse than its start.
 
     The loop picks its best round by a reduced-setting verification, which is noisy (on the
@@ -209,7 +211,8 @@ def certify_final(refined, epsilon: float = 1e-3, beta: float = 1e-16, seed: int
     with the largest certified volume (``volume_samples`` domain states, the same for all) is
     returned: ``(value function, VerificationResult, round, {round: volume})``. ``refined`` is a
     :class:`training.retraining.RefineResult`; rounds other than the best are compared only when
-    the run kept ``rounds/`` (``keep_rounds``, the default).
+    the run kept ``rounds/`` (``keep_rounds``, the default). ``threads``: torch CPU threads,
+    chosen as the CLI does (``None`` or ``0``: the cores idle now; :func:`hj_envs.cpu.use_threads`).
     """
     from safety_filter.verification.verify import verify
     from training.io import load_value_function

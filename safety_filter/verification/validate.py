@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from hj_envs.cpu import with_threads
 from safety_filter.verification.result import VerificationResult
 from safety_filter.verification.rollout import RolloutConfig, rollout
 from safety_filter.verification.sampling import (
@@ -66,14 +67,18 @@ class ValidationReport:
                 f"{self.policy_safe_fraction:.4f}")
 
 
+@with_threads
 def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, seed: int = 0, *,
              rollout_config: RolloutConfig | None = None, domain_samples: int = 100_000,
              alpha: float = 0.05, chunk: int = 100_000, device: torch.device | str = "cpu",
-             dtype: torch.dtype = torch.float32, progress: bool = True) -> ValidationReport:
+             dtype: torch.dtype = torch.float32, progress: bool = True,
+             threads: int | None = None) -> ValidationReport:
     """Estimate the failure rate inside the recovered set and the domain fractions.
 
     ``delta`` is a number or a :class:`VerificationResult` (its level and rollout settings are
     used; an uncertified result is refused). Sampling runs in chunks of ``chunk`` states.
+    ``threads``: torch CPU threads, chosen as the CLI does (``None`` or ``0``: the cores idle now;
+    :func:`hj_envs.cpu.use_threads`); the caller's count is restored afterwards.
     """
     from tqdm.auto import tqdm  # noqa: PLC0415
 

@@ -48,6 +48,7 @@ from collections.abc import Callable
 
 import torch
 
+from hj_envs.cpu import with_threads
 from safety_filter.verification.algorithm import TestContext, run_paper, run_pilot, start_level
 from safety_filter.verification.executors import Executor, local_executor, resolve_executor
 from safety_filter.verification.journal import Journal, journaled
@@ -115,6 +116,7 @@ def _jsonable(d: dict) -> dict:
     return encode(dict(d))
 
 
+@with_threads
 def verify(
     vf,
     epsilon: float = 1e-3,
@@ -143,6 +145,7 @@ def verify(
     progress: bool = True,
     journal: str | None = None,
     min_acceptance: float = MIN_ACCEPTANCE,
+    threads: int | None = None,
 ) -> VerificationResult:
     """Run Algorithm 1 (see the module docstring) on ``vf`` and return a :class:`VerificationResult`.
 
@@ -191,6 +194,10 @@ def verify(
             numerically empty (status ``"empty"``, nothing certified).
         journal: path of a JSONL file recording finished shards; a rerun with the same
             arguments resumes from it (see :class:`Journal`).
+        threads: torch CPU threads of the run, chosen as ``hjr verify`` does: ``None``
+            (default) or ``0``: the cores idle now (:func:`hj_envs.cpu.auto_threads`; ``None``
+            keeps a count the process chose with :func:`hj_envs.cpu.set_threads`); a positive
+            number: that many. The caller's count is restored afterwards.
     """
     t_start = time.perf_counter()
     eps, b = _check_unit("epsilon", epsilon), _check_unit("beta", beta)
