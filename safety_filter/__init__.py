@@ -24,6 +24,7 @@ from safety_filter.integrations.vector import VectorSafetyFilterWrapper
 from safety_filter.integrations.wrapper import SafetyFilterWrapper, delta_from_certificate
 from safety_filter.trust.certificate import SCHEMA_VERSION
 from safety_filter.trust.policy import UnsignedCertificateWarning, trust_key
+from safety_filter.trust.shipped import load_verified
 from safety_filter.verification.band import attach_band, certify_band
 from safety_filter.verification.refined import RefinedResult, refined_verify
 from safety_filter.verification.result import load_certificate
@@ -44,6 +45,6 @@ __all__ = [
     "UnsignedCertificateWarning", "ValidationReport", "VectorSafetyFilterWrapper",
     "VerificationResult", "attach_band", "certify_band", "certify_episodes", "check_dt",
     "clopper_pearson_upper", "confirm_plan", "delta_from_certificate", "exact_sample_count",
-    "load_certificate", "paper_sample_count", "refined_verify", "rollout", "sample_count",
+    "load_certificate", "load_verified", "paper_sample_count", "refined_verify", "rollout", "sample_count",
     "trust_key", "validate", "verify",
 ]

@@ -31,6 +31,7 @@ PUBLIC = {
     "delta_from_certificate": "safety_filter.filtering.levels",
     "exact_sample_count": "safety_filter.verification.scenario",
     "load_certificate": "safety_filter.verification.result",
+    "load_verified": "safety_filter.trust.shipped",  # DESIGN.md's safety_filter.pretrained
     "paper_sample_count": "safety_filter.verification.scenario",
     "refined_verify": "safety_filter.verification.refined",
     "rollout": "safety_filter.verification.rollout",
