@@ -247,3 +247,35 @@ def test_user_defined_system_trains_and_loads(tmp_path):
         load_value_function(tmp_path / "user")
     vf = load_value_function(tmp_path / "user", system=_Drifter())
     assert vf.fingerprint() == res.value_function.fingerprint()
+
+
+def test_init_warm_starts_from_a_saved_model(tmp_path):
+    """``init=``: step 0 holds the source weights exactly (not the seeded initialisation), the
+    run is recorded, and a wrong system / shape / source is refused with a clear error."""
+    system = hj_envs.make_system("dubins3d-avoid")
+    cfg = TrainConfig(**TINY, parameterization="exact")
+    src = train(system, cfg, tmp_path / "src")
+    zero = cfg.replace(steps=0, curriculum_steps=0, pretrain_steps=0)
+    start = train(system, zero, tmp_path / "start", init=tmp_path / "src")
+    assert _same(_weights(start.value_function), _weights(src.value_function))
+    fresh = train(system, zero, tmp_path / "fresh")
+    assert not _same(_weights(fresh.value_function), _weights(src.value_function))
+    record = json.loads((tmp_path / "start" / "config.json").read_text())["init"]
+    assert record["sha256"] == src.value_function.fingerprint()["sha256"]
+    assert load_value_function(tmp_path / "start").metadata["train"]["init"] == record
+    # fine-tuning continues from there: the same steps from the source differ from a fresh run
+    tune = cfg.replace(curriculum_steps=0, lr=2e-4)
+    a = train(system, tune, tmp_path / "ft", init=tmp_path / "src", max_steps=12)
+    b = train(system, tune, tmp_path / "scratch", max_steps=12)
+    assert _losses(tmp_path / "ft") != _losses(tmp_path / "scratch")
+    # resuming a warm-started run needs the same source and ends where an unbroken run ends
+    whole = train(system, tune, tmp_path / "ft-whole", init=tmp_path / "src")
+    rest = train(system, tune, tmp_path / "ft", init=tmp_path / "src", resume=True)
+    assert rest.resumed_from == 12 and a.steps == 12 and b.steps == 12
+    assert _same(_weights(rest.value_function), _weights(whole.value_function))
+    with pytest.raises(ValueError, match="did not start from"):
+        train(system, tune, tmp_path / "ft", init=tmp_path / "fresh", resume=True)
+    with pytest.raises(ValueError, match="system"):
+        train(hj_envs.make_system("dubins3d-reach"), zero, tmp_path / "x1", init=tmp_path / "src")
+    with pytest.raises(ValueError, match="network"):
+        train(system, zero.replace(width=24), tmp_path / "x2", init=tmp_path / "src")

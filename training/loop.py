@@ -196,6 +196,7 @@ def train(
     handle_signals: bool = True,
     *,
     threads: int | None = None,
+    init: str | os.PathLike | None = None,
 ) -> TrainResult:
     """Train a DeepReach value function for ``system``.
 
@@ -211,6 +212,11 @@ def train(
         threads: torch CPU threads (default ``config.threads``); ``None``/``0`` choose as
             ``hjr train`` does, the cores idle at the start (:func:`hj_envs.cpu.use_threads`). The
             caller's count is restored afterwards.
+        init: warm start: a saved model (run directory or ``model.json``) of the same system and
+            network shape whose weights start this run instead of the seeded initialisation
+            (fine-tuning, e.g. more steps at the full horizon with ``curriculum_steps=0`` and a
+            lower ``lr``). Recorded in ``config.json`` (path and weights digest); a resumed run
+            keeps its checkpoint's weights and needs the same ``init`` digest.
 
     Returns:
         :class:`TrainResult` (the trained value function and where it was written).
@@ -225,11 +231,31 @@ def train(
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
     with use_threads(threads if threads is not None else (config.threads or None)):
-        return _train(system, config, out_dir, resume, max_steps, handle_signals)
+        return _train(system, config, out_dir, resume, max_steps, handle_signals, init)
+
+
+def _load_init(path, system: ControlAffineSystem, vf: NeuralValueFunction) -> dict:
+    """Copy the weights of the model at ``path`` into ``vf``; returns its record for config.json.
+
+    Raises ValueError when the model is of another system or another network shape."""
+    from training.io import load_value_function
+
+    src = load_value_function(path)
+    if not isinstance(src, NeuralValueFunction):
+        raise ValueError(f"init={path}: not a neural value function")
+    if not spec_equal(src.system.spec(), system.spec()):
+        raise ValueError(f"init={path}: the model is for system {src.system.spec()}, "
+                         f"not {system.spec()}")
+    if src.model_spec() != vf.model_spec():
+        raise ValueError(f"init={path}: its network ({src.model_spec()}) differs from this "
+                         f"config's ({vf.model_spec()}); width, depth, omega_0, encoding and "
+                         "parameterization must match")
+    vf.net.load_state_dict(src.net.state_dict())
+    return {"path": str(path), "sha256": src.fingerprint()["sha256"]}
 
 
 def _train(system: ControlAffineSystem, config: TrainConfig, out_dir, resume: bool,
-           max_steps: int | None, handle_signals: bool) -> TrainResult:
+           max_steps: int | None, handle_signals: bool, init=None) -> TrainResult:
     """:func:`train` on the threads it chose."""
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{system.name}-{system.mode}"
     out.mkdir(parents=True, exist_ok=True)
@@ -263,9 +289,26 @@ def _train(system: ControlAffineSystem, config: TrainConfig, out_dir, resume: bo
         sampler.generator.set_state(state.rng)
         balance, wall0, start = state.balance_weight, state.wall_seconds, state.step
         resumed_from = start
-    atomic_write_json(out / "config.json", {"schema": "hj-envs/train-config",
-                                            "schema_version": 1, "config": cfg_dict,
-                                            "system": spec})
+    init_record = None
+    if init is not None:
+        if resumed_from is not None:
+            # the checkpoint holds the weights; only check it started from the same model
+            from training.io import load_value_function
+
+            before = _config_init(out)
+            digest = load_value_function(init).fingerprint()["sha256"]
+            if before is None or before.get("sha256") != digest:
+                raise ValueError(f"{out}: the checkpoint did not start from init={init}")
+            init_record = before
+        else:
+            init_record = _load_init(init, system, vf)
+    elif resumed_from is not None:
+        init_record = _config_init(out)
+    record = {"schema": "hj-envs/train-config", "schema_version": 1, "config": cfg_dict,
+              "system": spec}
+    if init_record is not None:
+        record["init"] = init_record
+    atomic_write_json(out / "config.json", record)
     total = config.total_steps if max_steps is None else min(config.total_steps, int(max_steps))
     log_fh, log = _open_log(out / "log.csv", start if resumed_from is not None else None)
     tb = _tensorboard(out, config.tensorboard)
@@ -282,6 +325,8 @@ def _train(system: ControlAffineSystem, config: TrainConfig, out_dir, resume: bo
                         wall_seconds=seconds, losses=last)
         meta = {"train": {"step": step, "total_steps": config.total_steps, "losses": last,
                           "wall_seconds": seconds, "config": cfg_dict}}
+        if init_record is not None:
+            meta["train"]["init"] = init_record
         # the resume state first: state.json is never behind model.json
         save_train_state(out, st, cfg_dict, spec)
         save_value_function(vf, out, metadata=meta)
@@ -386,6 +431,14 @@ def _train(system: ControlAffineSystem, config: TrainConfig, out_dir, resume: bo
     steps_done = max(start, total)
     final = last or _state_losses(out)
     return TrainResult(vf, out, steps_done, wall(), final, resumed_from)
+
+
+def _config_init(out: Path) -> dict | None:
+    """The ``init`` record of ``out/config.json`` (None without one)."""
+    try:
+        return json.loads((out / "config.json").read_text()).get("init")
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def _state_losses(out: Path) -> dict:

@@ -2,6 +2,7 @@
 
     hjr train dubins3d-avoid --preset cpu --out runs/dubins3d-avoid [--resume] [--points 4000 ...]
     hjr train --system my_module:MySystem --param horizon=1.0 --out runs/mine
+    hjr train air3d --init runs/air3d --curriculum-steps 0 --steps 3000 --lr 2e-4 --out runs/air3d-ft
     hjr import-reference PATH/deepreach-verification/dubins3d-avoid-poor --out models/poor
 
 Every :class:`~training.config.TrainConfig` field is an option (``hjr train --help`` lists them
@@ -54,7 +55,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config = config_from_args(system, args.preset, args)
     out = args.out or f"runs/{system.name}-{system.mode}"
     try:
-        result = train(system, config, out, resume=args.resume, max_steps=args.max_steps)
+        result = train(system, config, out, resume=args.resume, max_steps=args.max_steps,
+                       init=args.init)
     except TrainingInterrupted as e:
         argv = getattr(args, "_argv", None) or sys.argv[1:]
         print(f"hjr train: {e.signal_name}: stopped at step {e.step} of {config.total_steps}; "
@@ -64,6 +66,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except NonFiniteLossError as e:
         print(f"hjr train: {e}", file=sys.stderr)
         return 1
+    except (ValueError, FileNotFoundError) as e:
+        raise CLIError(str(e)) from None
     print(json.dumps({"out": str(result.out_dir), "model": str(result.model_path),
                       "steps": result.steps, "wall_seconds": round(result.wall_seconds, 2),
                       "losses": result.losses, **result.value_function.fingerprint()}, indent=1))
@@ -100,6 +104,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the checkpoint in --out (threads, progress and logging "
                         "options may differ)")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="warm start from a saved model of the same system and network shape "
+                        "(run dir or model.json), e.g. to fine-tune at the full horizon with "
+                        "--curriculum-steps 0 --lr 2e-4")
     p.add_argument("--max-steps", type=int, default=None,
                    help="stop after this many total steps (with a checkpoint)")
     add_config_arguments(p)
