@@ -139,3 +139,62 @@ def test_plan_check_errors():
     reach, reach_cert = load_verified("dubins3d-reach")
     with pytest.raises(ValueError, match="plan_check applies to avoid filters"):
         SafetyFilter(reach, reach_cert, 0.0, dt=0.05, plan_check=1)
+
+
+def test_plan_safe_under_a_disturbance_is_every_member_rolled_out_in_the_env():
+    """Windy car: a plan adversary's simulation is the env rolled out under the plan with that
+    member as its disturbance (a callable of the state and time: the best response to the
+    learned value at ``tau = T - t``, a constant corner, a random signal), and ``plan_safe``
+    passes exactly where every member's simulation does."""
+    vf, cert = load_verified("dubins3d-avoid-wind")
+    env = gym.make("hj_envs/Dubins3DAvoidWind-v0", disturbance="none")
+    core = SafetyFilter.for_env(env, vf, cert, margin=0.02)
+    members = core.plan_adversaries()
+    assert len(members) == 1 + 4 + 4  # best response, 2^2 corners, 4 random signals
+    rng = np.random.default_rng(1)
+    x = torch.tensor(rng.uniform([-1, -1, -np.pi], [1, 1, np.pi], (6000, 3)))
+    with torch.no_grad():
+        v = vf.value(x.float(), vf.system.horizon)
+    x = x[(v > -0.02) & (v < 0.06) & (vf.system.target(x) > 0)][:12]
+    k_plan, horizon, dt = core.plan_steps(), vf.system.horizon, core.dt
+
+    def env_rollout(e, row) -> tuple[bool, bool]:
+        e.reset(options={"state": row.numpy()})
+        for k in range(k_plan):
+            state = torch.as_tensor(e.unwrapped.state, dtype=torch.float64)[None]
+            a = core.safe_action(state, max(horizon - k * dt, 0.0))[0]
+            _, _, term, trunc, info = e.step(a.numpy())
+            if info["cost"] > 0:
+                return False, False
+            if term or trunc:
+                return True, True
+        return True, False
+
+    compared = 0
+    # one member of each kind in the env: the best response, a corner, a random signal
+    for member in (members[0], members[1], members[5]):
+        def dist(state, t, member=member):
+            k = int(round(t / dt))
+            s = torch.as_tensor(state, dtype=torch.float64)[None]
+            _, g = vf.value_and_gradient(s.float(), torch.tensor(max(horizon - k * dt, 0.0)))
+            return member(k, s, g)[0].numpy()
+
+        e = gym.make("hj_envs/Dubins3DAvoidWind-v0", disturbance=dist)
+        sim = core._plan_rollout(x, 1, member)
+        for i, row in enumerate(x):
+            ok, ended = env_rollout(e, row)
+            if not ended:
+                assert bool(sim[i]) == ok
+                compared += 1
+            else:
+                assert ok or not sim[i]
+    assert compared > 20
+    every = torch.ones(len(x), dtype=torch.bool)
+    for member in members:
+        every &= core._plan_rollout(x, 1, member)
+    got = core.plan_safe(x, 1)
+    assert torch.equal(got, every)
+    assert 0 < int(got.sum()) < len(got)
+    # against the nominal plan alone (no disturbance) some rows pass that the family fails
+    nominal = core._plan_rollout(x, 1, None)
+    assert bool((nominal & ~got).any())

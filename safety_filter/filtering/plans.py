@@ -4,6 +4,17 @@
 as it starts, at the env's step and integrator, for ``H`` plan horizons with a restart after
 each (:meth:`PlanChecks.plan_safe`); a plan that fails gets a rescue action whose next
 state's plan passes (:meth:`PlanChecks.check_plans`).
+
+**Under a disturbance** (a system with a disturbance box) a plan passes only if it passes against
+every member of a plan adversary family, each simulated separately: the disturbance's best
+response to the learned value at every step, ``d*(x, grad V(x, tau))``; each corner of the box
+held for the whole plan; and :data:`PLAN_RANDOM_SIGNALS` seeded random bang-bang signals
+(:func:`safety_filter.verification.rollout.random_signals`, period :data:`PLAN_SIGNAL_PERIOD`,
+seed 0, the family the shipped certificates name, restarted with every plan). The certificate's
+per-state falsifier is not run (a search per plan start would cost hundreds of rollouts); the
+check is a computation against these members, not a worst case over all signals. A rescue
+action passes only if, for every corner of the box over its step, the next state is out of the
+target and its plan passes.
 """
 
 from __future__ import annotations
@@ -15,10 +26,14 @@ import torch
 
 from safety_filter.filtering.info import FilterInfo
 
-__all__ = ["PLAN_EXPIRY_RTOL", "PlanChecks"]
+__all__ = ["PLAN_EXPIRY_RTOL", "PLAN_RANDOM_SIGNALS", "PLAN_SIGNAL_PERIOD", "PlanChecks"]
 
 #: a plan has run its horizon when ``elapsed >= T * (1 - PLAN_EXPIRY_RTOL)`` (rounding of ``s + dt``)
 PLAN_EXPIRY_RTOL = 1e-9
+#: random bang-bang signals in the plan adversary family (systems with a disturbance input)
+PLAN_RANDOM_SIGNALS = 4
+#: their switching period in seconds
+PLAN_SIGNAL_PERIOD = 0.1
 
 
 class PlanChecks:
@@ -39,19 +54,62 @@ class PlanChecks:
         own failure test); after ``K`` steps the plan restarts at ``s = 0`` (as the filter
         restarts a plan that ran its horizon). ``R`` value-and-gradient calls per step."""
         h = int(self.plan_check if horizons is None else horizons)
-        k_plan, horizon = self.plan_steps(), float(self.system.horizon)
         with torch.no_grad():
             ok = self.system.target(states) > 0
-            idx = torch.nonzero(ok).flatten()  # rows still out of the target, and their states
-            x = states[idx]
-            for k in range(k_plan * h):
-                if not idx.numel():
+            if self._corners is None:
+                return ok & self._plan_rollout(states, h, None)
+            for adversary in self.plan_adversaries(states.dtype, states.device):
+                live = torch.nonzero(ok).flatten()
+                if not live.numel():
                     break
-                a = self.safe_action(x, max(horizon - (k % k_plan) * self.dt, 0.0))
-                x = self.lookahead(x, self.control_of(a))
-                out = self.system.target(x) > 0
-                ok[idx[~out]] = False
-                x, idx = x[out], idx[out]
+                ok[live] = self._plan_rollout(states[live], h, adversary)
+        return ok
+
+    def plan_adversaries(self, dtype=torch.float64, device=None) -> list:
+        """The plan adversary family (module docstring): functions ``(k, x, grad) -> d [R, k]``
+        of the plan's step ``k``, the states and ``grad V`` there; empty without a disturbance."""
+        if self._corners is None:
+            return []
+        from safety_filter.verification.rollout import RolloutConfig, random_signals
+
+        system = self.system
+        # in the states' dtype: a float32 corner (0.1 -> 0.10000000149) would leave the box
+        members = [lambda k, x, grad: system.optimal_disturbance(x, grad.to(x.dtype))]
+        for c in self._corners.to(device=device, dtype=dtype):
+            members.append(lambda k, x, grad, c=c: c.expand(x.shape[0], -1))
+        signals = random_signals(system, RolloutConfig(random_signals=PLAN_RANDOM_SIGNALS,
+                                                       signal_period=PLAN_SIGNAL_PERIOD))
+        pieces = signals.shape[1]
+        for sig in signals.to(device=device, dtype=dtype):
+            def member(k, x, grad, sig=sig):
+                p = min(int(math.floor(k * self.dt / PLAN_SIGNAL_PERIOD + 1e-9)), pieces - 1)
+                return sig[p].expand(x.shape[0], -1)
+            members.append(member)
+        return members
+
+    def _plan_rollout(self, states: torch.Tensor, h: int, adversary) -> torch.Tensor:
+        """``[R]`` bool: the plan from ``states`` stays out of the target for ``h`` horizons
+        (``adversary``: the disturbance, a plan adversary member, or None for none)."""
+        k_plan, horizon = self.plan_steps(), float(self.system.horizon)
+        ok = torch.ones(states.shape[0], dtype=torch.bool, device=states.device)
+        idx = torch.arange(states.shape[0], device=states.device)
+        x = states
+        for k in range(k_plan * h):
+            if not idx.numel():
+                break
+            tau = max(horizon - (k % k_plan) * self.dt, 0.0)
+            if adversary is None:
+                a, d = self.safe_action(x, tau), None
+            else:
+                xf = x.to(torch.float32)
+                t = torch.as_tensor(tau, device=x.device).to(torch.float32)
+                _, grad = self.value_function.value_and_gradient(xf, t)
+                a = self._action_of_gradient(xf, grad)
+                d = adversary(k % k_plan, x, grad)
+            x = self.lookahead(x, self.control_of(a), d)
+            out = self.system.target(x) > 0
+            ok[idx[~out]] = False
+            x, idx = x[out], idx[out]
         return ok
 
     def rescue_candidates(self, backup: torch.Tensor) -> list[torch.Tensor]:
@@ -101,11 +159,7 @@ class PlanChecks:
                 todo = torch.nonzero(~done).flatten()
                 if not todo.numel():
                     break
-                x1 = self.lookahead(xb[todo], self.control_of(cand[todo]))
-                with torch.no_grad():
-                    good = self.system.target(x1) > 0
-                if good.any():
-                    good[good.clone()] = self.plan_safe(x1[good])
+                good = self._rescue_passes(xb[todo], self.control_of(cand[todo]))
                 sel = todo[good]
                 info.applied_action[bad[sel]] = cand[sel]
                 done[sel] = True
@@ -118,6 +172,24 @@ class PlanChecks:
             info.expired[saved] = False
             info.plan_unsafe[bad[~done]] = True
         return info
+
+    def _rescue_passes(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """``[R]`` bool: the next state is out of the target and its plan passes, for every
+        corner of the disturbance box over the step (the one next state without one)."""
+        corners = [None] if self._corners is None else list(self._corners)
+        good = torch.ones(states.shape[0], dtype=torch.bool, device=states.device)
+        for c in corners:
+            live = torch.nonzero(good).flatten()
+            if not live.numel():
+                break
+            d = None if c is None else c.to(states.device).expand(live.numel(), -1)
+            x1 = self.lookahead(states[live], controls[live], d)
+            with torch.no_grad():
+                fine = self.system.target(x1) > 0
+            if fine.any():
+                fine[fine.clone()] = self.plan_safe(x1[fine])
+            good[live] = fine
+        return good
 
     def _checked(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
                  ) -> FilterInfo:
