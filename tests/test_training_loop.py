@@ -279,3 +279,36 @@ def test_init_warm_starts_from_a_saved_model(tmp_path):
         train(hj_envs.make_system("dubins3d-reach"), zero, tmp_path / "x1", init=tmp_path / "src")
     with pytest.raises(ValueError, match="network"):
         train(system, zero.replace(width=24), tmp_path / "x2", init=tmp_path / "src")
+
+
+def test_adaptive_points_are_the_top_residuals_and_resume_exactly(tmp_path):
+    """``adaptive_points``: the kept candidates are the brute-force top-k of ``|HJB residual|``
+    under the step's network; a run with them differs from one without, and a split run resumes
+    bit for bit (the selection depends only on the network and the seeded candidates)."""
+    from training.loop import build_value_function
+    from training.losses import hjb_residual
+    from training.sampling import top_residual
+
+    system = hj_envs.make_system("dubins3d-avoid")
+    cfg = TrainConfig(**TINY, parameterization="exact", adaptive_points=16,
+                      adaptive_oversample=5)
+    vf = build_value_function(system, cfg)
+    g = torch.Generator().manual_seed(3)
+    x, tau = system.sample_domain(80, g), torch.rand(80, generator=g)
+    xa, ta = top_residual(system, vf, x, tau, 16)
+    v, gx, gt = vf.value_gradient_dtau(x, tau)
+    r = hjb_residual(system, x, v, gx, gt).abs().detach()
+    order = torch.argsort(r, descending=True)[:16]
+    assert torch.equal(xa, x[order]) and torch.equal(ta, tau[order])
+    dropped = torch.ones(80, dtype=torch.bool)
+    dropped[order] = False
+    assert float(r[order].min()) >= float(r[dropped].max())
+    with pytest.raises(ValueError, match="adaptive_oversample"):
+        TrainConfig(**TINY, adaptive_points=4, adaptive_oversample=0)
+    full = train(system, cfg, tmp_path / "full")
+    train(system, cfg.replace(adaptive_points=0), tmp_path / "plain")
+    assert _losses(tmp_path / "full") != _losses(tmp_path / "plain")
+    train(system, cfg, tmp_path / "part", max_steps=11)
+    rest = train(system, cfg, tmp_path / "part", resume=True)
+    assert _same(_weights(full.value_function), _weights(rest.value_function))
+    assert _losses(tmp_path / "full") == _losses(tmp_path / "part")

@@ -50,6 +50,12 @@ class TrainConfig:
                               "there the PDE takes dV/dx by central differences (0: off)")
     kink_smoothing: float = _f(0.02, "relative step h of those central differences")
     kink_weight: float = _f(1.0, "weight of the kink-point PDE loss")
+    adaptive_points: int = _f(0, "extra PDE points a step where the HJB residual is largest: the "
+                                 "top adaptive_points by |residual| under the current network "
+                                 "among adaptive_oversample x as many uniform (x, tau) "
+                                 "candidates (0: off)")
+    adaptive_oversample: int = _f(4, "candidates per adaptive point")
+    adaptive_weight: float = _f(1.0, "weight of the adaptive-point PDE loss")
     points: int = _f(65000, "collocation points (x, tau) per step")
     boundary_points: int = _f(10000, "extra points at tau = 0 for the boundary loss "
                                      "(vanilla/residual)")
@@ -99,6 +105,9 @@ class TrainConfig:
         need(0 < self.kink_smoothing < 1, "kink_smoothing must be in (0, 1)")
         need(self.kink_points >= 0 and self.kink_weight >= 0,
              "kink_points and kink_weight must be >= 0")
+        need(self.adaptive_points >= 0 and self.adaptive_weight >= 0,
+             "adaptive_points and adaptive_weight must be >= 0")
+        need(self.adaptive_oversample >= 1, "adaptive_oversample must be >= 1")
         need(self.grad_clip >= 0 and self.boundary_weight >= 0,
              "grad_clip and boundary_weight must be >= 0")
         need(self.parameterization == "vanilla" or self.output_offset == 0.0,

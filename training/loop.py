@@ -50,7 +50,7 @@ from training.io import save_value_function, spec_equal
 from training.losses import boundary_loss, pde_loss
 from training.networks import Siren
 from training.ordered import ordered_mean
-from training.sampling import Sampler
+from training.sampling import Sampler, top_residual
 from training.value_function import InputEncoding, NeuralValueFunction
 
 __all__ = ["NonFiniteLossError", "TrainResult", "TrainingInterrupted", "build_value_function",
@@ -360,6 +360,12 @@ def _train(system: ControlAffineSystem, config: TrainConfig, out_dir, resume: bo
                         gxk = vf.central_difference_gradient(xk, tk, config.kink_smoothing)
                         terms["pde"] = terms["pde"] + config.kink_weight * pde_loss(
                             system, xk, vk, gxk, gtk, config.loss_norm)
+                    if batch.xa is not None:
+                        xa, ta = top_residual(system, vf, batch.xa.to(device),
+                                              batch.taua.to(device), config.adaptive_points)
+                        va, gxa, gta = vf.value_gradient_dtau(xa, ta)
+                        terms["pde"] = terms["pde"] + config.adaptive_weight * pde_loss(
+                            system, xa, va, gxa, gta, config.loss_norm)
                 if batch.x0 is not None:
                     x0 = batch.x0.to(device)
                     v0 = vf.value(x0, torch.zeros(x0.shape[0], device=device, dtype=x0.dtype),

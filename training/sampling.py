@@ -7,7 +7,10 @@ steps draws, from one seeded ``torch.Generator`` (CPU, so every device sees the 
   boundary loss only;
 * training: ``points`` states uniform over the domain with ``tau ~ U(0, tau_max)``,
   ``tau_max = T min(1, (k - P + 1) / C)`` (``T`` from the start when ``C = 0``), plus
-  ``boundary_points`` states at ``tau = 0`` for ``vanilla`` / ``residual``.
+  ``boundary_points`` states at ``tau = 0`` for ``vanilla`` / ``residual``;
+* with ``adaptive_points = A``: ``A * adaptive_oversample`` more uniform ``(x, tau)`` candidates,
+  of which the training loop keeps the ``A`` with the largest HJB residual under the network of
+  that step (:func:`top_residual`), so a resumed run selects exactly what an unbroken one does.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import torch
 from hj_envs.system import ControlAffineSystem
 from training.config import TrainConfig
 
-__all__ = ["Batch", "Sampler", "kink_states", "tau_max_at"]
+__all__ = ["Batch", "Sampler", "kink_states", "tau_max_at", "top_residual"]
 
 
 @dataclass
@@ -34,6 +37,8 @@ class Batch:
     tau_max: float
     xk: torch.Tensor | None = None
     tauk: torch.Tensor | None = None
+    xa: torch.Tensor | None = None
+    taua: torch.Tensor | None = None
 
 
 def tau_max_at(config: TrainConfig, horizon: float, step: int) -> float:
@@ -67,7 +72,28 @@ class Sampler:
         if cfg.kink_points:
             xk = kink_states(sysm, cfg.kink_points, cfg.kink_smoothing, g)
             tauk = torch.rand(cfg.kink_points, generator=g) * tmax
-        return Batch(x, tau, x0, False, tmax, xk, tauk)
+        xa = taua = None
+        if cfg.adaptive_points:
+            n = cfg.adaptive_points * cfg.adaptive_oversample
+            xa = sysm.sample_domain(n, g)
+            taua = torch.rand(n, generator=g) * tmax
+        return Batch(x, tau, x0, False, tmax, xk, tauk, xa, taua)
+
+
+def top_residual(system: ControlAffineSystem, vf, x: torch.Tensor, tau: torch.Tensor, k: int
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` candidates ``(x [k, n], tau [k])`` of ``x [C, n], tau [C]`` with the largest
+    ``|max(dV/dtau - H(x, dV/dx), V - l)|`` under ``vf`` (residual-based adaptive sampling: the
+    HJB-VI error concentrates where the value has sharp features, e.g. Air3D's head-on
+    boundary). Scored without a graph to the parameters."""
+    from training.losses import hjb_residual
+
+    v, gx, gt = vf.value_gradient_dtau(x, tau)
+    with torch.no_grad():
+        r = hjb_residual(system, x, v.detach(), gx.detach(), gt.detach()).abs()
+        r = torch.nan_to_num(r, nan=0.0)
+        idx = torch.topk(r, min(int(k), r.shape[0])).indices
+    return x[idx], tau[idx]
 
 
 def kink_states(system: ControlAffineSystem, k: int, h: float, generator: torch.Generator,
