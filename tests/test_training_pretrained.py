@@ -42,3 +42,25 @@ def test_pretrained_loads_and_matches_ground_truth(name):
     # the fixture is a coarse grid; the shipped models score >= 0.98 against a 101^3 grid
     assert res.iou >= 0.93
     assert res.false_safe <= 0.01
+
+
+def test_evaluate_cli_scores_against_a_saved_truth(tmp_path, capsys):
+    """``python -m training.evaluate MODEL --truth GRID.npz --taus``: the shipped Dubins3D avoid
+    model against the test grid scores a high IoU at T, and the same at T through --taus; a grid
+    of another system is refused."""
+    import json
+    from pathlib import Path
+
+    from training.evaluate import main
+
+    root = Path(__file__).resolve().parents[1]
+    model = root / "training" / "pretrained" / "dubins3d-avoid.json"
+    assert main([str(model), "--truth", str(root / "tests/fixtures/dubins3d-avoid-gt.npz"),
+                 "--taus", "1.0", "0.5", "--samples", "20000"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["brt"]["iou"] > 0.9 and out["brt"]["tau"] == 1.0
+    assert out["brt_at"][0] == out["brt"]
+    assert out["brt_at"][1]["tau"] == 0.5
+    assert out["brt_at"][1]["true_brt_fraction"] < out["brt"]["true_brt_fraction"]
+    with pytest.raises(SystemExit):
+        main([str(model), "--truth", str(root / "tests/fixtures/dubins3d-reach-gt.npz")])

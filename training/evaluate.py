@@ -6,7 +6,9 @@
   ground truth (:mod:`hj_envs.ground_truth`, :mod:`hj_envs.metrics`), Monte-Carlo over the domain.
 * :func:`ground_truth`: solve (hj_reachability) and cache a grid ground truth.
 
-``python -m training.evaluate RUN_DIR [--grid 101]`` prints the scores of a run as JSON.
+``python -m training.evaluate RUN_DIR [--grid 101 | --truth GRID.npz] [--taus 0.5 1.0]`` prints
+the scores of a run as JSON (``--truth``: a saved ``hjr ground-truth`` file, checked to be of the
+model's system; ``--taus``: also score the BRT at those times-to-go).
 """
 
 from __future__ import annotations
@@ -50,16 +52,18 @@ def ground_truth(system: ControlAffineSystem, grid_points: int = 101,
     return gt
 
 
-def brt_scores(vf: ValueFunction, truth: ValueFunction, n_samples: int = 200_000, seed: int = 0
-               ) -> dict:
-    """IoU / false-safe / false-unsafe at ``tau = T`` (:func:`hj_envs.metrics.compare_sets`)."""
+def brt_scores(vf: ValueFunction, truth: ValueFunction, n_samples: int = 200_000, seed: int = 0,
+               tau: float | None = None) -> dict:
+    """IoU / false-safe / false-unsafe at ``tau`` (default ``T``;
+    :func:`hj_envs.metrics.compare_sets`)."""
     from hj_envs.metrics import compare_sets
 
     with torch.no_grad():
-        res = compare_sets(vf, truth, n_samples=n_samples, seed=seed)
+        res = compare_sets(vf, truth, n_samples=n_samples, seed=seed, tau=tau)
     return {"iou": res.iou, "false_safe": res.false_safe, "false_unsafe": res.false_unsafe,
             "learned_brt_fraction": res.learned_brt_fraction,
-            "true_brt_fraction": res.true_brt_fraction, "n_samples": n_samples, "seed": seed}
+            "true_brt_fraction": res.true_brt_fraction, "n_samples": n_samples, "seed": seed,
+            "tau": float(vf.system.horizon if tau is None else tau)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="score a trained value function")
     p.add_argument("path", help="run dir / model json")
     p.add_argument("--grid", type=int, default=101, help="ground-truth grid points per dim")
+    p.add_argument("--truth", default=None, metavar="GRID.npz",
+                   help="a saved ground truth (hjr ground-truth) instead of solving --grid")
+    p.add_argument("--taus", type=float, nargs="*", default=[],
+                   help="also score the BRT at these times-to-go")
     p.add_argument("--samples", type=int, default=200_000)
     args = p.parse_args(argv)
     vf = load_value_function(args.path)
@@ -76,8 +84,20 @@ def main(argv: list[str] | None = None) -> int:
         from hj_envs.systems import analytic_value_function
 
         out["value_error"] = analytic_error(vf, analytic_value_function(vf.system))
-    if vf.system.state_dim <= 4:
-        out["brt"] = brt_scores(vf, ground_truth(vf.system, args.grid), args.samples)
+    if args.truth:
+        from hj_envs.ground_truth import load_ground_truth
+
+        truth = load_ground_truth(args.truth)
+        if not truth.system.same_as(vf.system):
+            p.error(f"--truth {args.truth} is for {truth.system.spec()}, the model for "
+                    f"{vf.system.spec()}")
+    elif vf.system.state_dim <= 4:
+        truth = ground_truth(vf.system, args.grid)
+    else:
+        truth = None
+    if truth is not None:
+        out["brt"] = brt_scores(vf, truth, args.samples)
+        out["brt_at"] = [brt_scores(vf, truth, args.samples, tau=t) for t in args.taus]
     print(json.dumps(out, indent=1))
     return 0
 
