@@ -12,7 +12,7 @@ from hj_envs.integrators import step_tensor
 from hj_envs.sets import Ball, Box
 
 SYSTEM_NAMES = ["dubins3d-avoid", "dubins3d-reach", "multi-vehicle-collision", "rocket-landing",
-                "single-integrator"]
+                "single-integrator", "cartpole"]
 
 
 def dense_controls(control_set, per_dim: int) -> torch.Tensor:

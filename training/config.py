@@ -176,6 +176,9 @@ PRESETS: dict[tuple[str, str], dict] = {
     # The 9-D system uses _CPU as it is (the "*" entry). Rocket: l(x) spans about [-10, 130] over
     # the domain, so the network's output is scaled by 50 (V - l reaches tens of units).
     ("rocket-landing", "cpu"): {**_CPU, "output_scale": 50.0},
+    # Cart-pole (4-D, l(x) in [-0.43, 1] over the domain): the "*" settings, named here so that
+    # they can be tuned in one place; UNTESTED for accuracy (no run against the grid yet).
+    ("cartpole", "cpu"): _CPU,
     ("*", "cpu"): _CPU,
 }
 

@@ -4,6 +4,7 @@ from hj_envs.envs.core import ReachabilityEnv
 from hj_envs.envs.presets import ENV_DEFAULTS, ENV_PRESETS, build_preset
 from hj_envs.envs.tasks import (
     Air3DEvadeTask,
+    CartPoleTrackTask,
     Dubins3DGoalTask,
     MultiVehicleSwapTask,
     TargetReachTask,
@@ -12,8 +13,9 @@ from hj_envs.envs.tasks import (
 from hj_envs.envs.vector import ReachabilityVectorEnv
 
 __all__ = [
-    "ENV_PRESETS", "Air3DEvadeTask", "Dubins3DGoalTask", "MultiVehicleSwapTask", "ReachabilityEnv",
-    "ReachabilityVectorEnv", "Task", "TargetReachTask", "build_preset", "register_envs",
+    "ENV_PRESETS", "Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask", "MultiVehicleSwapTask",
+    "ReachabilityEnv", "ReachabilityVectorEnv", "Task", "TargetReachTask", "build_preset",
+    "register_envs",
 ]
 
 

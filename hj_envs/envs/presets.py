@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 from hj_envs.envs.tasks import (
     Air3DEvadeTask,
+    CartPoleTrackTask,
     Dubins3DGoalTask,
     MultiVehicleSwapTask,
     TargetReachTask,
@@ -40,6 +41,7 @@ ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] =
                                 "hj_envs/MultiVehicleCollision-v0"),
     "rocket-landing": ("rocket-landing", _rocket_task, "hj_envs/RocketLanding-v0"),
     "air3d": ("air3d", Air3DEvadeTask, "hj_envs/Air3D-v0"),
+    "cartpole": ("cartpole", CartPoleTrackTask, "hj_envs/CartPoleSafe-v0"),
 }
 
 

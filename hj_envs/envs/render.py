@@ -38,7 +38,12 @@ class Renderer:
         ax.set_aspect("equal")
         ax.set_xlim(sys.domain_low[0], sys.domain_high[0])
         ax.set_ylim(sys.domain_low[1], sys.domain_high[1])
-        if sys.name == "dubins3d":
+        if sys.name == "cartpole":  # the track (its ends at +-x_threshold) seen from the side
+            ax.set_ylim(-0.5, 2.5 * sys.half_length + 0.5)
+            ax.plot([sys.domain_low[0], sys.domain_high[0]], [0.0, 0.0], color="0.5")
+            for end in (-sys.x_threshold, sys.x_threshold):
+                ax.axvline(end, color="tab:red", alpha=0.5)
+        elif sys.name == "dubins3d":
             colour = "tab:red" if sys.mode == "avoid" else "tab:green"
             ax.add_patch(Circle((0, 0), sys.radius, color=colour, alpha=0.5))
         elif sys.name == "rocket-landing":
@@ -59,6 +64,11 @@ class Renderer:
                 self._arrow(x, y, th, 0.15, CAR_COLOURS[i])
         elif sys.name == "rocket-landing":
             self._arrow(s[0], s[1], s[2] + math.pi / 2, 12.0, "k")
+        elif sys.name == "cartpole":  # theta from upright, positive towards +x
+            ax.add_patch(Rectangle((s[0] - 0.25, 0.0), 0.5, 0.2, color="tab:blue"))
+            pole = 2.0 * sys.half_length
+            ax.plot([s[0], s[0] + pole * math.sin(s[2])], [0.2, 0.2 + pole * math.cos(s[2])],
+                    color="tab:brown", linewidth=3)
         else:
             th = s[2] if sys.state_dim > 2 and 2 in sys.periodic_dims else None
             if th is None:

@@ -7,14 +7,15 @@ from functools import partial
 
 from hj_envs.system import ControlAffineSystem
 from hj_envs.systems.air3d import Air3D
+from hj_envs.systems.cartpole import CartPole
 from hj_envs.systems.dubins3d import Dubins3D
 from hj_envs.systems.multi_vehicle import MultiVehicleCollision
 from hj_envs.systems.rocket import RocketLanding
 from hj_envs.systems.single_integrator import SingleIntegrator, analytic_value_function
 
 __all__ = [
-    "Air3D", "DUBINS3D_WIND", "Dubins3D", "MultiVehicleCollision", "RocketLanding", "SYSTEMS",
-    "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
+    "Air3D", "CartPole", "DUBINS3D_WIND", "Dubins3D", "MultiVehicleCollision", "RocketLanding",
+    "SYSTEMS", "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
     "system_from_spec",
 ]
 
@@ -27,6 +28,7 @@ SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
     "dubins3d-reach": partial(Dubins3D, mode="reach"),
     "dubins3d-avoid-wind": partial(Dubins3D, mode="avoid", wind=DUBINS3D_WIND),
     "air3d": Air3D,
+    "cartpole": CartPole,
     "multi-vehicle-collision": MultiVehicleCollision,
     "rocket-landing": RocketLanding,
     "single-integrator": SingleIntegrator,
