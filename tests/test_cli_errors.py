@@ -110,8 +110,15 @@ def test_verify_takes_a_shipped_model_name(tmp_path, capsys):
 
 @pytest.mark.parametrize("env, model", [("dubins3d-reach", "dubins3d-reach"),
                                         ("rocket-landing", "rocket-landing")])
-def test_rl_picks_the_model_of_its_env(env, model, tmp_path, capsys):
+def test_rl_picks_the_model_of_its_env(env, model, tmp_path, capsys, monkeypatch):
     pytest.importorskip("stable_baselines3")
+    import safety_filter.evaluation.rl as rl_lib
+
+    # PPO's rollout of 128 steps per arm instead of SB3's 2,048 (what ``--timesteps 64`` rounds
+    # up to): still whole episodes on both arms (at most 50 and 100 steps), the same command path
+    real = rl_lib.train_agent
+    monkeypatch.setattr(rl_lib, "train_agent", lambda *a, **kw: real(
+        *a, **kw, algo_kwargs={"n_steps": 128, "batch_size": 64}))
     out = tmp_path / "rl"
     rc = main(["rl", env, "--compare", "--timesteps", "64", "--quiet", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
@@ -119,6 +126,7 @@ def test_rl_picks_the_model_of_its_env(env, model, tmp_path, capsys):
 
     rows = json.loads((out / "summary.json").read_text())
     assert [r["filtered"] for r in rows] == [False, True]
+    assert [r["timesteps_run"] for r in rows] == [128, 128]
     for r in rows:
         d = out / r["label"]
         assert (d / "model.zip").is_file()

@@ -89,9 +89,12 @@ def test_truly_unsafe_fraction_at_most_epsilon_over_20_seeds(mode, c, method):
     uncorrected = frac(c, 0.0)
     assert uncorrected > 2 * EPS  # the learned set itself is badly wrong
     fractions = []
+    # one shard per test (paper N = 791, pilot confirm N = 445, both <= 1024): the same algorithm
+    # and statistics with a quarter of the batched rollout steps of 256-state shards (the shards'
+    # aggregation is pinned by the exact tests above, which keep FAST's 256)
     for seed in range(20):
         res = verify(shifted, EPS, BETA, seed=seed, method=method,
-                     **dict(FAST, dt_check_samples=0))
+                     **dict(FAST, dt_check_samples=0, shard_size=1024))
         assert res.certified
         fractions.append(frac(c, res.delta))
     assert max(fractions) <= EPS, fractions

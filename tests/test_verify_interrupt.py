@@ -1,5 +1,10 @@
 """SIGINT to ``hjr verify --journal`` keeps the finished shards and says how to resume; the rerun
-completes from the journal to the certificate an uninterrupted run gives."""
+completes from the journal to the certificate an uninterrupted run gives.
+
+Only the interrupted run needs a process of its own (it receives the signal); the rerun and the
+uninterrupted reference are the same command run in this process (``hjr.main.main``), which saves
+two interpreter and torch start-ups. The run is sized to last a few seconds after the third
+journal line (about 20 shards; it was 12,000 samples at dt 0.005, 110 shards, before)."""
 
 import json
 import os
@@ -9,9 +14,11 @@ import sys
 import time
 from pathlib import Path
 
+from hjr.main import main
+
 ROOT = Path(__file__).resolve().parents[1]
-ARGS = ["verify", "dubins3d-avoid", "--epsilon", "0.01", "--beta", "1e-6", "--dt", "0.005",
-        "--n-samples", "12000",
+ARGS = ["verify", "dubins3d-avoid", "--epsilon", "0.01", "--beta", "1e-6", "--dt", "0.01",
+        "--n-samples", "2000",
         "--shard-size", "128", "--dt-check-samples", "0", "--quiet", "--threads", "1"]
 
 
@@ -28,7 +35,12 @@ def _hjr(args):
                             stderr=subprocess.PIPE, text=True, preexec_fn=_child_signals)
 
 
-def test_sigint_keeps_the_journal_and_the_rerun_completes(tmp_path):
+def _in_process(args, capsys) -> None:
+    rc = main(args)
+    assert rc == 0, capsys.readouterr().err
+
+
+def test_sigint_keeps_the_journal_and_the_rerun_completes(tmp_path, capsys):
     journal, cert, ref = tmp_path / "j.jsonl", tmp_path / "c.json", tmp_path / "ref.json"
     p = _hjr([*ARGS, "--journal", str(journal), "--out", str(cert)])
     deadline = time.time() + 120
@@ -41,14 +53,12 @@ def test_sigint_keeps_the_journal_and_the_rerun_completes(tmp_path):
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130 and "Traceback" not in err
     assert "rerun the same command to resume" in err and not cert.exists()
-    kept = len(journal.read_text().splitlines())
-    assert kept >= 3
-    q = _hjr([*ARGS, "--journal", str(journal), "--out", str(cert)])
-    _, err = q.communicate(timeout=300)
-    assert q.returncode == 0, err
-    r = _hjr([*ARGS, "--out", str(ref)])
-    _, err = r.communicate(timeout=300)
-    assert r.returncode == 0, err
+    kept = journal.read_text().splitlines()
+    assert len(kept) >= 3
+    _in_process([*ARGS, "--journal", str(journal), "--out", str(cert)], capsys)
+    resumed = journal.read_text().splitlines()
+    assert resumed[:len(kept)] == kept and len(resumed) > len(kept)  # went on from the journal
+    _in_process([*ARGS, "--out", str(ref)], capsys)
     a, b = json.loads(cert.read_text()), json.loads(ref.read_text())
     assert a["delta"] == b["delta"]
     assert [h["failures"] for h in a["history"]] == [h["failures"] for h in b["history"]]
