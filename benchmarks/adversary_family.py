@@ -17,12 +17,16 @@ Rows (``--rows``; each needs its files, made by the commands below):
 
 * ``air3d``: ``runs/air3d`` (``hjr train air3d --preset cpu --out runs/air3d``), pursuer turn
   rate 3, grid ``runs/air3d-gt101.npz`` (``hjr ground-truth air3d --grid 101 --out ...``);
-* ``air3d-wp1``, ``air3d-wp0``: the same training with ``--param pursuer_omega=1.0`` (``0.0``),
+* ``air3d-wp1``, ``air3d-wp0``: a short training (the 4-minute run a new user tries) with
+  ``--param pursuer_omega=1.0`` (``0.0``): ``hjr train air3d --preset cpu --param
+  pursuer_omega=1.0 --steps 2000 --curriculum-steps 1500 --points 4000 --out runs/air3d-wp1s``,
   verified for the full game (``omega_p = 3``): a network that under-estimates the pursuer;
 * ``air3d-perturbed``: ``runs/air3d`` with every weight perturbed by 5% of its layer's standard
   deviation (seeded): a deliberately wrong gradient;
 * ``windy-car``: ``runs/d3a-wind`` (``hjr train dubins3d-avoid-wind --preset cpu ...``), grid
-  ``runs/d3a-wind-gt101.npz``.
+  ``runs/d3a-wind-gt101.npz``;
+* ``air3d-shipped``: the shipped ``air3d`` model (``training/pretrained/air3d.json``; its
+  fine-tuning commands are in its metadata), grid ``runs/air3d-gt101.npz``.
 
     python benchmarks/adversary_family.py --rows air3d windy-car      # bench-results/...
 """
@@ -45,10 +49,11 @@ from _output import add_out_argument  # noqa: E402
 
 ROWS = {
     "air3d": ("runs/air3d/model.json", {}, "runs/air3d-gt101.npz", None),
-    "air3d-wp1": ("runs/air3d-wp1/model.json", {}, "runs/air3d-gt101.npz", None),
-    "air3d-wp0": ("runs/air3d-wp0/model.json", {}, "runs/air3d-gt101.npz", None),
+    "air3d-wp1": ("runs/air3d-wp1s/model.json", {}, "runs/air3d-gt101.npz", None),
+    "air3d-wp0": ("runs/air3d-wp0s/model.json", {}, "runs/air3d-gt101.npz", None),
     "air3d-perturbed": ("runs/air3d/model.json", {}, "runs/air3d-gt101.npz", 0.05),
     "windy-car": ("runs/d3a-wind/model.json", {}, "runs/d3a-wind-gt101.npz", None),
+    "air3d-shipped": ("training/pretrained/air3d.json", {}, "runs/air3d-gt101.npz", None),
 }
 
 
