@@ -13,13 +13,16 @@ look-ahead passes only for the worst corner of the disturbance box), once per di
 
 The same runs from the task's own starts (``task_*`` keys; the pursuer ahead and closing, the
 obstacle straight ahead) split the failures by whether the start lies in the certified set
-(``failures_in``): the filter promises nothing from outside it.
+(``failures_in``): the filter promises nothing from outside it. The ``taskin_*`` keys start every
+row from the task's own start distribution conditioned on the certified set (rejection sampling;
+``taskin_acceptance`` is the fraction kept): the certified starts where the greedy path meets the
+adversary, so that the bare agent mostly fails and the filter has work to do.
 
 Rows: ``windy-car`` (the shipped ``dubins3d-avoid-wind`` model and certificate, the demo's greedy
 agent that steers at the goal behind the obstacle, grid ``runs/d3a-wind-gt101.npz`` made by
-``hjr ground-truth dubins3d-avoid-wind --grid 101``); ``air3d`` (``runs/air3d`` with the
-certificate ``runs/air3d-cert.json`` from ``hjr verify runs/air3d --out runs/air3d-cert.json``,
-an evader that steers at its waypoint, grid ``runs/air3d-gt101.npz``).
+``hjr ground-truth dubins3d-avoid-wind --grid 101``); ``air3d`` (the shipped ``air3d`` model and
+certificate, an evader that steers at its waypoint, grid ``runs/air3d-gt101.npz`` made by
+``hjr ground-truth air3d --grid 101``).
 
     python benchmarks/disturbance_filter_demo.py --rows windy-car air3d   # bench-results/...
 """
@@ -56,15 +59,36 @@ def _row(name: str):
     if name == "windy-car":
         vf, cert = load_verified("dubins3d-avoid-wind")
         return vf, cert, "hj_envs/Dubins3DAvoidWind-v0", "runs/d3a-wind-gt101.npz", None
+    if name == "air3d":
+        vf, cert = load_verified("air3d")
+        return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
+    # air3d-cpu: the unshipped cpu-preset network and its own certificate (earlier rows)
     vf = load_value_function(ROOT / "runs/air3d/model.json")
     cert = read_certificate(ROOT / "runs/air3d-cert.json", vf)
     return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
 
 
+def task_starts_in_set(env_id: str, vf, cert, n: int, seed: int) -> tuple[np.ndarray, float]:
+    """``(starts [n, state_dim], acceptance)``: draws of the task's own start distribution
+    (``task.sample_initial_state``, one generator seeded by ``seed``) kept where they lie in the
+    certified set, in draw order, and the fraction kept."""
+    from safety_filter.integrations.starts import in_certified_set
+
+    task = gym.make(env_id).unwrapped.task
+    rng = np.random.default_rng(seed)
+    kept, drawn = [], 0
+    while sum(len(k) for k in kept) < n:
+        batch = np.stack([task.sample_initial_state(rng) for _ in range(n)])
+        drawn += len(batch)
+        kept.append(batch[in_certified_set(vf, cert, batch)])
+    starts = np.concatenate(kept)
+    return starts[:n], float(sum(len(k) for k in kept)) / drawn
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rows", nargs="+", default=["windy-car", "air3d"],
-                   choices=["windy-car", "air3d"])
+                   choices=["windy-car", "air3d", "air3d-cpu"])
     p.add_argument("--episodes", type=int, default=4096)
     p.add_argument("--seed", type=int, default=0)
     add_out_argument(p, "disturbance_filter_demo.json", merges=True)
@@ -83,7 +107,9 @@ def main(argv=None) -> int:
         vf, cert, env_id, grid_path, agent = _row(name)
         grid = load_ground_truth(ROOT / grid_path)
         starts = sample_certified_starts(vf, cert, args.episodes, args.seed)
-        rec = {"env_id": env_id, "episodes": args.episodes, "delta": float(cert["delta"])}
+        task_in, acceptance = task_starts_in_set(env_id, vf, cert, args.episodes, args.seed)
+        rec = {"env_id": env_id, "episodes": args.episodes, "delta": float(cert["delta"]),
+               "taskin_acceptance": acceptance}
         for kind, kw in (("random", {"disturbance": "random"}),
                          ("value", {"disturbance": "adversarial",
                                     "disturbance_value_function": vf}),
@@ -95,7 +121,8 @@ def main(argv=None) -> int:
                 if filtered:
                     env = VectorSafetyFilterWrapper(env, vf, cert)
                 policy = agent or vector_pursuit_policy(env)
-                for where, options in (("", {"state": starts}), ("task_", None)):
+                for where, options in (("", {"state": starts}), ("task_", None),
+                                       ("taskin_", {"state": task_in})):
                     t0 = time.perf_counter()
                     res = run_first_episodes(env, policy, args.seed, options,
                                              lambda s, vf=vf, cert=cert: in_certified_set(vf, cert, s))

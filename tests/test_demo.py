@@ -58,3 +58,24 @@ def test_hjr_demo_certifies_the_filtered_agent_per_episode(capsys):
     # N = ceil(ln 0.01 / ln 0.8) = 21 episodes, none fails: bound 1 - 0.01^(1/21) = 0.197
     assert "0 failures in 21 episodes" in line and "at most 0.197" in line
     assert "Certified at epsilon = 0.2" in line
+
+
+@pytest.mark.parametrize("model", ["air3d", "dubins3d-avoid-wind"])
+def test_hjr_demo_games_split_failures_by_certified_start(model, capsys):
+    """The games' demo: the greedy agent (the evader at its waypoint, the windy car at its goal)
+    fails bare; behind the filter no episode that starts in the certified set fails, and the
+    counts on the split line add up to the table's."""
+    import re
+
+    n = 12
+    assert main(["demo", "--model", model, "--episodes", str(n), "--out", ""]) == 0
+    text = capsys.readouterr().out
+    rows = {line.split()[0] + (" +" if "+ filter" in line else ""): line.split()
+            for line in text.splitlines() if line.startswith("greedy")}
+    assert float(rows["greedy"][1]) >= 0.5
+    m = re.search(r"certified set \{V\(x, T\) > [-+.\d]+\}: (\d+)/(\d+); failures from them: "
+                  r"(\d+) unfiltered, (\d+) filtered", text)
+    assert m, text
+    n_in, total, f_raw, f_filt = map(int, m.groups())
+    assert total == n and f_filt == 0 and n_in >= 1
+    assert f_raw <= n_in and f_raw <= round(float(rows["greedy"][1]) * n)

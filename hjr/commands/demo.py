@@ -1,10 +1,13 @@
 """``hjr demo``: an agent with and without the safety filter, on a shipped verified model.
 
-Avoid models (dubins3d-avoid, multi-vehicle-collision): the agent steers each car straight at its
-goal (pure pursuit), so on ``Dubins3DAvoid-v0`` it drives into the obstacle and on
-``MultiVehicleCollision-v0`` the cars meet in the centre. The same agent behind
+Avoid models (dubins3d-avoid, multi-vehicle-collision, dubins3d-avoid-wind, air3d): the agent
+steers each car straight at its goal (pure pursuit), so on ``Dubins3DAvoid-v0`` it drives into the
+obstacle, on ``MultiVehicleCollision-v0`` the cars meet in the centre, and on ``Air3D-v0`` the
+evader flies at its waypoint, straight at the pursuer coming the other way. The same agent behind
 :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
-collisions, successes and interventions and saves a picture of the paths.
+collisions, successes and interventions, splits the failures by whether the episode started
+inside the certified set (the filter promises nothing from outside it), and saves a picture of
+the paths.
 
 Reach models (rocket-landing, dubins3d-reach): the agent ignores the goal: ``--agent random``
 (default) draws uniform actions in [-1, 1]^m, i.e. uniform torques in [-250, 250] for the rocket,
@@ -27,7 +30,7 @@ from pathlib import Path
 from hjr.commands import add_command
 from hjr.errors import CLIError
 
-AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind")
+AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d")
 REACH_MODELS = ("rocket-landing", "dubins3d-reach")
 DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
@@ -119,7 +122,9 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     band = safe_env.band_delta is not None
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
     dist = raw_env.unwrapped.disturbance
-    print(f"{env_id}: pursuit agent, {args.episodes} episodes, seeds {args.seed}.."
+    agent = ("evader agent (steers at its waypoint, ignores the pursuer)"
+             if raw_env.unwrapped.system.name == "air3d" else "pursuit agent")
+    print(f"{env_id}: {agent}, {args.episodes} episodes, seeds {args.seed}.."
           + ("" if dist is None else f", disturbance {dist.describe()}"))
     print(f"certified level delta = {certificate['delta']:+.4f}  "
           f"({certificate.get('guarantee', '')})")
@@ -133,6 +138,7 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
         s = st.summary()
         print(f"{name:22s}{s['failure_rate']:14.2f}{s['success_rate']:14.2f}"
               f"{s['mean_return']:13.1f}{s['intervention_rate']:15.2f}")
+    _print_certified_split(vf, float(safe_env.delta), raw, filtered)
     if args.out:
         plot_demo(raw_env.unwrapped.system, raw, filtered, raw_env.unwrapped.task.goals(),
                   args.out)
@@ -140,6 +146,29 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     if args.certify_episodes:
         _certify(args, safe_env, policy)
     return 0
+
+
+def _print_certified_split(vf, level: float, raw, filtered) -> None:
+    """Failures split by where the episode started: inside the certified set the filter promises
+    safety (with a one-sided 95% Clopper-Pearson bound on the filtered failure rate there)."""
+    import numpy as np
+
+    from safety_filter.integrations.starts import in_certified_set
+    from safety_filter.verification.scenario import clopper_pearson_upper
+
+    n = vf.system.state_dim
+    inside = in_certified_set(vf, level, np.stack([s[:n] for s in raw.starts]))
+    n_in = int(inside.sum())
+    f_raw = sum(f and i for f, i in zip(raw.failed, inside))
+    f_filt = sum(f and i for f, i in zip(filtered.failed, inside))
+    print(f"starts in the certified set {{V(x, T) > {level:+.4f}}}: {n_in}/{len(inside)}; "
+          f"failures from them: {f_raw} unfiltered, {f_filt} filtered"
+          + (f" (95% upper bound on the filtered rate: "
+             f"{clopper_pearson_upper(f_filt, n_in, 0.05):.3g})" if n_in else ""))
+    out_raw, out_filt = raw.failures - f_raw, filtered.failures - f_filt
+    if out_raw or out_filt:
+        print(f"failures from other starts (no filter promises anything there): {out_raw} "
+              f"unfiltered, {out_filt} filtered")
 
 
 def _demo_reach(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
@@ -223,10 +252,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                     formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="dubins3d-avoid", choices=DEMO_MODELS,
                    help="shipped verified model (and its env); default dubins3d-avoid")
-    p.add_argument("--disturbance", default=None, choices=("none", "random", "adversarial"),
-                   help="models with a disturbance input (dubins3d-avoid-wind): the env's "
-                        "disturbance (default the env's own: random; adversarial: the best "
-                        "response to the shipped model)")
+    p.add_argument("--disturbance", default=None,
+                   choices=("none", "random", "adversarial", "pursuit"),
+                   help="models with a disturbance input (dubins3d-avoid-wind, air3d): the env's "
+                        "disturbance (default the env's own: random for the wind, pursuit for "
+                        "Air3D; adversarial: the best response to the shipped model)")
     p.add_argument("--agent", default=None, choices=("random", "zero"),
                    help="reach models: the agent behind the filter, random (uniform actions in "
                         "[-1, 1]^m, seeded; default) or zero (do nothing)")

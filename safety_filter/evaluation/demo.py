@@ -32,10 +32,19 @@ __all__ = ["EpisodeStats", "RandomAgent", "ReachEpisodes", "ZeroAgent", "plot_de
 
 
 def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np.ndarray]:
-    """Steer every Dubins car of ``env`` at its goal: ``a = clip(gain * heading error, -1, 1)``."""
+    """Steer every Dubins car of ``env`` at its goal: ``a = clip(gain * heading error, -1, 1)``.
+
+    On Air3D (``hj_envs/Air3D-v0``) the evader steers at its waypoint, which the observation gives
+    in the evader's frame (``obs[3:5]``), and ignores the pursuer."""
     base = env.unwrapped
-    goals = [(gx, gy) for gx, gy, _ in base.task.goals()]
     system = base.system
+    if system.name == "air3d":
+        def evade(obs: np.ndarray) -> np.ndarray:
+            err = math.atan2(float(obs[4]), float(obs[3]))
+            return np.array([max(-1.0, min(1.0, gain * err))], dtype=np.float32)
+
+        return evade
+    goals = [(gx, gy) for gx, gy, _ in base.task.goals()]
     if system.name == "dubins3d":
         cars = [(0, 1, 2)]
     elif system.name == "multi-vehicle-collision":
@@ -57,7 +66,10 @@ def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np
 
 
 def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) -> None:
-    """Save a two-panel PNG of ``raw`` and ``filtered`` episode paths (obstacle and goals drawn)."""
+    """Save a two-panel PNG of ``raw`` and ``filtered`` episode paths (obstacle and goals drawn).
+
+    Air3D paths are drawn in the evader's frame: the pursuer's relative position, the capture
+    disk at the origin."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,9 +77,9 @@ def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str
     from matplotlib.patches import Circle
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), sharey=True)
-    cars = [(0, 1)] if system.name == "dubins3d" else [(0, 1), (2, 3), (4, 5)]
+    cars = [(0, 1)] if system.name in ("dubins3d", "air3d") else [(0, 1), (2, 3), (4, 5)]
     for ax, stats, title in ((axes[0], raw, "greedy agent"), (axes[1], filtered, "with safety filter")):
-        if system.name == "dubins3d":
+        if system.name in ("dubins3d", "air3d"):
             ax.add_patch(Circle((0, 0), system.radius, color="tab:red", alpha=0.4))
         for gx, gy, r in goals:
             ax.add_patch(Circle((gx, gy), r, color="tab:green", alpha=0.3))
@@ -75,6 +87,8 @@ def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str
             for k, (ix, iy) in enumerate(cars):
                 ax.plot(path[:, ix], path[:, iy], lw=0.8, color=f"C{k}")
         ax.set_title(f"{title}: {stats.failures}/{len(stats.returns)} failures")
+        if system.name == "air3d":
+            ax.set_xlabel("pursuer x relative to the evader")
         ax.set_aspect("equal")
         ax.set_xlim(system.domain_low[0], system.domain_high[0])
         ax.set_ylim(system.domain_low[1], system.domain_high[1])

@@ -42,7 +42,8 @@ def episode_succeeded(info: dict) -> bool:
 
 @dataclass
 class EpisodeStats:
-    """Counts of :func:`run_episodes` (``paths``: the observations of each episode, if kept)."""
+    """Counts of :func:`run_episodes` (``paths``: the observations of each episode, if kept;
+    ``failed`` / ``starts``: per episode, whether it failed and its first observation)."""
 
     returns: list[float] = field(default_factory=list)
     failures: int = 0
@@ -50,6 +51,8 @@ class EpisodeStats:
     steps: int = 0
     interventions: int = 0
     paths: list[np.ndarray] = field(default_factory=list)
+    failed: list[bool] = field(default_factory=list)
+    starts: list[np.ndarray] = field(default_factory=list)
 
     def summary(self) -> dict:
         n = len(self.returns)
@@ -87,6 +90,8 @@ def run_episodes(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episo
             raise RuntimeError(f"episode {k} did not end within max_steps={max_steps}")
         stats.returns.append(total)
         stats.failures += int(failed)
+        stats.failed.append(bool(failed))
+        stats.starts.append(np.asarray(path[0]))
         stats.successes += int(episode_succeeded(info))
         if keep_paths:
             stats.paths.append(np.array(path))
