@@ -91,6 +91,10 @@ def main(argv=None) -> int:
                    choices=["windy-car", "air3d", "air3d-cpu"])
     p.add_argument("--episodes", type=int, default=4096)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plan-check", type=int, default=0,
+                   help="the filter's plan_check (default 0, the filter's default)")
+    p.add_argument("--kinds", nargs="+", default=["random", "value", "grid"],
+                   choices=["random", "value", "grid"], help="adversaries to run")
     add_out_argument(p, "disturbance_filter_demo.json", merges=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -109,17 +113,19 @@ def main(argv=None) -> int:
         starts = sample_certified_starts(vf, cert, args.episodes, args.seed)
         task_in, acceptance = task_starts_in_set(env_id, vf, cert, args.episodes, args.seed)
         rec = {"env_id": env_id, "episodes": args.episodes, "delta": float(cert["delta"]),
-               "taskin_acceptance": acceptance}
+               "taskin_acceptance": acceptance, "plan_check": args.plan_check}
         for kind, kw in (("random", {"disturbance": "random"}),
                          ("value", {"disturbance": "adversarial",
                                     "disturbance_value_function": vf}),
                          ("grid", {"disturbance": "adversarial",
                                    "disturbance_value_function": grid})):
+            if kind not in args.kinds:
+                continue
             for filtered in (False, True):
                 env = gym.make_vec(env_id, num_envs=args.episodes,
                                    vectorization_mode="vector_entry_point", **kw)
                 if filtered:
-                    env = VectorSafetyFilterWrapper(env, vf, cert)
+                    env = VectorSafetyFilterWrapper(env, vf, cert, plan_check=args.plan_check)
                 policy = agent or vector_pursuit_policy(env)
                 for where, options in (("", {"state": starts}), ("task_", None),
                                        ("taskin_", {"state": task_in})):
