@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 __all__ = ["DEFAULT_DIR", "add_force_argument", "add_out_argument", "check_new", "default_out",
-           "say_updating"]
+           "merge_row", "say_updating"]
 
 #: the default output directory, relative to the current directory
 DEFAULT_DIR = Path("bench-results")
@@ -54,3 +54,17 @@ def say_updating(path: str | Path) -> None:
     """Print that ``path`` exists and is being updated (for the scripts that merge entries)."""
     if Path(path).exists():
         print(f"updating {path} (its entries are kept; the ones of this run are replaced)")
+
+
+def merge_row(path: str | Path, name: str, row: dict) -> None:
+    """Set ``rows[name] = row`` in the results JSON at ``path`` (created with ``{"rows": {}}``
+    when missing) and write it back atomically, so a crash mid-run keeps the rows already done."""
+    import json
+
+    from hj_envs.fileio import atomic_write_json
+
+    path = Path(path)
+    out = json.loads(path.read_text()) if path.is_file() else {"rows": {}}
+    out.setdefault("rows", {})[name] = row
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, json.loads(json.dumps(out, default=str)))

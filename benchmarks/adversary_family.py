@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import sys
 import time
 from pathlib import Path
@@ -45,7 +44,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _output import add_out_argument  # noqa: E402
+from _output import add_out_argument, merge_row  # noqa: E402
 
 ROWS = {
     "air3d": ("runs/air3d/model.json", {}, "runs/air3d-gt101.npz", None),
@@ -110,8 +109,6 @@ def main(argv=None) -> int:
     from safety_filter.verification.rollout import RolloutConfig
     from training.io import load_value_function
 
-    out_path = Path(args.out)
-    out = json.loads(out_path.read_text()) if out_path.is_file() else {"rows": {}}
     base = RolloutConfig()
     family = RolloutConfig(random_signals=args.random_signals, signal_period=0.1,
                            falsifier_iterations=args.falsifier_iterations,
@@ -150,9 +147,7 @@ def main(argv=None) -> int:
                   f"{row[label]['optimal_pursuer']['captured']}/"
                   f"{row[label]['optimal_pursuer']['states']}, {steps:,d} state-steps, "
                   f"{secs:.0f} s", flush=True)
-        out["rows"][name] = row
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        out_path.write_text(json.dumps(out, indent=1, default=str))
+        merge_row(args.out, name, row)
     return 0
 
 

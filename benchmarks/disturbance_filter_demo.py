@@ -30,7 +30,6 @@ certificate, an evader that steers at its waypoint, grid ``runs/air3d-gt101.npz`
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -42,7 +41,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _output import add_out_argument  # noqa: E402
+from _output import add_out_argument, merge_row  # noqa: E402
 
 
 def _evader(obs: np.ndarray) -> np.ndarray:
@@ -105,8 +104,6 @@ def main(argv=None) -> int:
     from safety_filter.integrations.starts import in_certified_set, sample_certified_starts
     from safety_filter.integrations.vector import run_first_episodes, vector_pursuit_policy
 
-    out_path = Path(args.out)
-    out = json.loads(out_path.read_text()) if out_path.is_file() else {"rows": {}}
     for name in args.rows:
         vf, cert, env_id, grid_path, agent = _row(name)
         grid = load_ground_truth(ROOT / grid_path)
@@ -141,9 +138,7 @@ def main(argv=None) -> int:
                     print(f"{name} {key}: {res['failures']} failures ({res['failures_in']} from "
                           f"{res['starts_in']} certified starts), {res['successes']} successes "
                           f"of {res['episodes']} ({rec[key]['seconds']} s)", flush=True)
-        out["rows"][name] = rec
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        out_path.write_text(json.dumps(out, indent=1, default=str))
+        merge_row(args.out, name, rec)
     return 0
 
 

@@ -69,11 +69,17 @@ class Lookahead:
     def safe_action(self, states: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
         """``clip(2 (u* - lo) / (hi - lo) - 1, -1, 1)`` with ``u* = u*(x, grad V(x, tau))``:
         ``[B, n], [B] | float -> [B, m]`` float32 (one value-and-gradient call)."""
+        return self.safe_action_and_gradient(states, tau)[0]
+
+    def safe_action_and_gradient(self, states: torch.Tensor, tau: torch.Tensor | float
+                                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(action [B, m], grad V(x, tau) [B, n])``: :meth:`safe_action` and the float32
+        gradient it was computed from (one value-and-gradient call)."""
         x = states.to(torch.float32)
         t = torch.as_tensor(tau, device=x.device).to(torch.float32)
         with torch.no_grad():
             _, grad = self.value_function.value_and_gradient(x, t)
-        return self._action_of_gradient(x, grad)
+        return self._action_of_gradient(x, grad), grad
 
     def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
         """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""

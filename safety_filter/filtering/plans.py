@@ -77,8 +77,11 @@ class PlanChecks:
         members = [lambda k, x, grad: system.optimal_disturbance(x, grad.to(x.dtype))]
         for c in self._corners.to(device=device, dtype=dtype):
             members.append(lambda k, x, grad, c=c: c.expand(x.shape[0], -1))
-        signals = random_signals(system, RolloutConfig(random_signals=PLAN_RANDOM_SIGNALS,
-                                                       signal_period=PLAN_SIGNAL_PERIOD))
+        signals = getattr(self, "_plan_signals", None)
+        if signals is None:  # the same seeded signals for every plan: drawn once per filter
+            signals = self._plan_signals = random_signals(
+                system, RolloutConfig(random_signals=PLAN_RANDOM_SIGNALS,
+                                      signal_period=PLAN_SIGNAL_PERIOD))
         pieces = signals.shape[1]
         for sig in signals.to(device=device, dtype=dtype):
             def member(k, x, grad, sig=sig):
@@ -98,14 +101,8 @@ class PlanChecks:
             if not idx.numel():
                 break
             tau = max(horizon - (k % k_plan) * self.dt, 0.0)
-            if adversary is None:
-                a, d = self.safe_action(x, tau), None
-            else:
-                xf = x.to(torch.float32)
-                t = torch.as_tensor(tau, device=x.device).to(torch.float32)
-                _, grad = self.value_function.value_and_gradient(xf, t)
-                a = self._action_of_gradient(xf, grad)
-                d = adversary(k % k_plan, x, grad)
+            a, grad = self.safe_action_and_gradient(x, tau)
+            d = None if adversary is None else adversary(k % k_plan, x, grad)
             x = self.lookahead(x, self.control_of(a), d)
             out = self.system.target(x) > 0
             ok[idx[~out]] = False
