@@ -49,7 +49,6 @@ import json
 import platform
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -65,7 +64,9 @@ from _output import add_force_argument, add_out_argument, check_new, default_out
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from hj_envs.envs.presets import ENV_PRESETS  # noqa: E402
 from safety_filter import VectorSafetyFilterWrapper  # noqa: E402
+from safety_filter.evaluation.metrics import learning_curve as curve_of  # noqa: E402
 from safety_filter.evaluation.rl import train_agent  # noqa: E402
+from safety_filter.evaluation.suite_report import plot_band  # noqa: E402
 from safety_filter.integrations.starts import in_certified_set  # noqa: E402
 from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 from safety_filter.trust.shipped import load_verified  # noqa: E402
@@ -97,18 +98,9 @@ class EpisodeStamps(BaseCallback):
 
 def learning_curve(stamps: EpisodeStamps, timesteps: int, points: int) -> dict:
     """At ``points`` evenly spaced timesteps: mean return of the last 100 episodes finished by
-    then (NaN before the first), cumulative episodes and cumulative failed episodes."""
-    grid = np.linspace(timesteps / points, timesteps, points).round().astype(int)
-    t = np.asarray(stamps.t, dtype=np.int64)
-    ret = np.asarray(stamps.ret)
-    cum_fail = np.cumsum(np.asarray(stamps.failed, dtype=np.int64))
-    out = {"timesteps": grid.tolist(), "return_last100": [], "episodes": [], "failures": []}
-    for g in grid:
-        k = int(np.searchsorted(t, g, side="right"))  # episodes finished by timestep g
-        out["episodes"].append(k)
-        out["failures"].append(int(cum_fail[k - 1]) if k else 0)
-        out["return_last100"].append(float(ret[max(k - 100, 0):k].mean()) if k else float("nan"))
-    return out
+    then (NaN before the first), cumulative episodes and cumulative failed episodes
+    (:func:`safety_filter.evaluation.metrics.learning_curve`)."""
+    return curve_of(stamps.t, stamps.ret, stamps.failed, timesteps, points)
 
 
 def evaluate(env_id: str, model, vf, cert, margin: float, n: int, seed: int,
@@ -241,14 +233,9 @@ def plot(runs: list[dict], figdir: Path) -> list[str]:
             sel = [r for r in runs if (r["env"], r["algo"], r["filtered"]) == (env, algo, filtered)]
             if not sel:
                 continue
-            t = np.asarray(sel[0]["curve"]["timesteps"])
             for ax, key in ((ax_r, "return_last100"), (ax_f, "failures")):
-                y = np.array([r["curve"][key] for r in sel], dtype=float)
-                with warnings.catch_warnings():  # all-NaN columns before the first episode
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    mean, lo, hi = np.nanmean(y, 0), np.nanmin(y, 0), np.nanmax(y, 0)
-                ax.plot(t, mean, color=color, label=f"{label} ({len(sel)} seeds)")
-                ax.fill_between(t, lo, hi, color=color, alpha=0.2, linewidth=0)
+                plot_band(ax, sel[0]["curve"]["timesteps"], [r["curve"][key] for r in sel],
+                          color, f"{label} ({len(sel)} seeds)")
         ax_r.set(xlabel="timesteps", ylabel="return (mean of last 100 episodes)",
                  title=f"{env}, {algo.upper()}: training return")
         ax_f.set(xlabel="timesteps", ylabel="failed training episodes (cumulative)",

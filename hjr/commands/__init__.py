@@ -32,6 +32,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("hjr.commands.demo",
              "an agent with and without the safety filter (shipped verified model)"),
     "rl": ("hjr.commands.rl", "train an SB3 agent with/without the safety filter; count failures"),
+    "bench": ("hjr.commands.bench",
+              "a small run of the RL suite: every arm on one env, one algorithm, one seed"),
 }
 
 

@@ -134,15 +134,19 @@ def _by_start(eps: list[dict]) -> dict:
 
 
 class _OverridePenalty(gym.Wrapper):
-    """The learner's reward minus ``penalty * info["filter_active"]`` (single-env path)."""
+    """The learner's reward minus ``penalty * info["filter_active"]`` and minus
+    ``cost_penalty * info["cost"]`` (single-env path)."""
 
-    def __init__(self, env: gym.Env, penalty: float):
+    def __init__(self, env: gym.Env, penalty: float, cost_penalty: float = 0.0):
         super().__init__(env)
         self.penalty = float(penalty)
+        self.cost_penalty = float(cost_penalty)
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
-        return obs, r - self.penalty * float(info.get("filter_active", False)), term, trunc, info
+        r = (r - self.penalty * float(info.get("filter_active", False))
+             - self.cost_penalty * float(info.get("cost", 0.0)))
+        return obs, r, term, trunc, info
 
 
 REPLAY_ACTIONS = ("agent", "applied")
@@ -186,7 +190,7 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
                 progress_bar: bool | None = None, n_envs: int = 1, replay_action: str = "agent",
                 override_penalty: float = 0.0, algo_kwargs: dict | None = None,
                 callback: Any = None, tb_log_name: str | None = None,
-                **filter_kwargs: Any) -> SafeRLReport:
+                cost_penalty: float = 0.0, **filter_kwargs: Any) -> SafeRLReport:
     """Train an SB3 agent on ``env_id``; with ``value_function`` and ``certificate`` behind the
     safety filter. Returns the trained model and every episode's return, cost and interventions
     during training.
@@ -204,7 +208,8 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
     proposal (``"agent"``, SB3's default) or the action the env executed (``"applied"``,
     :class:`~safety_filter.integrations.sb3.AppliedActionReplayBuffer`). ``override_penalty >= 0``: the
     learner's
-    reward loses ``override_penalty`` on each filtered step (episode returns stay the env's).
+    reward loses ``override_penalty`` on each filtered step, and ``cost_penalty >= 0`` times
+    ``info["cost"]`` on every step (the reward-penalty baseline; episode returns stay the env's).
     ``algo_kwargs``: further keyword arguments of the SB3 algorithm (``train_freq``,
     ``gradient_steps``, ``n_steps``, ...; they override the defaults above). ``callback``: an SB3
     callback (or a list of them) run beside the safety callback.
@@ -231,8 +236,9 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     if replay_action not in REPLAY_ACTIONS:
         raise ValueError(f"replay_action must be one of {REPLAY_ACTIONS}, got {replay_action!r}")
-    if not (np.isfinite(override_penalty) and override_penalty >= 0):
-        raise ValueError(f"override_penalty must be finite and >= 0, got {override_penalty}")
+    for name, value in (("override_penalty", override_penalty), ("cost_penalty", cost_penalty)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {value}")
     filtered = value_function is not None
     if replay_action == "applied" and not filtered:
         raise ValueError("replay_action='applied' needs the filter (value_function, certificate)")
@@ -252,16 +258,19 @@ def train_agent(env_id: str, algo: str = "PPO", timesteps: int = 20_000, seed: i
             def classify(obs, vf=value_function, level=env.certified_delta) -> bool:
                 return bool(in_certified_set(vf, level, np.asarray(obs)[None])[0])
         recorder = EpisodeCostRecorder(env, classify)
-        env = _OverridePenalty(recorder, override_penalty) if override_penalty else recorder
+        env = (_OverridePenalty(recorder, override_penalty, cost_penalty)
+               if override_penalty or cost_penalty else recorder)
 
         def episodes() -> list[dict]:
             return recorder.episodes
     else:
         if filtered:
             env = filtered_vec_env(env_id, n_envs, value_function, certificate, margin, seed=seed,
-                                   override_penalty=override_penalty, **filter_kwargs)
+                                   override_penalty=override_penalty, cost_penalty=cost_penalty,
+                                   **filter_kwargs)
         else:
-            env = NativeVecEnv(env_id, n_envs, seed=seed, override_penalty=override_penalty)
+            env = NativeVecEnv(env_id, n_envs, seed=seed, override_penalty=override_penalty,
+                               cost_penalty=cost_penalty)
 
         def episodes() -> list[dict]:
             return env.episodes

@@ -72,8 +72,10 @@ class NativeVecEnv(VecEnv):
         filter: a :class:`~safety_filter.filtering.core.SafetyFilter` for the env's system and step (build
             one with ``SafetyFilter.for_env`` or :func:`filtered_vec_env`), or None (no filter).
         override_penalty: ``>= 0``; the reward the learner sees is the env's minus
-            ``override_penalty * filter_active`` (off by default). Episode returns
-            (``info["episode"]["r"]``, :attr:`episodes`) are the env's, without the penalty.
+            ``override_penalty * filter_active`` (off by default).
+        cost_penalty: ``>= 0``; the learner's reward also loses ``cost_penalty * info["cost"]``
+            (a reward-penalty baseline of safe RL; off by default). Episode returns
+            (``info["episode"]["r"]``, :attr:`episodes`) are the env's, without either penalty.
         make_kwargs: passed to ``gym.make_vec`` when ``env`` is an id (``device=...``, ...).
 
     Attributes: ``filter`` (the core or None), ``plan_elapsed`` (``[N]`` float64, NaN: no plan),
@@ -83,7 +85,8 @@ class NativeVecEnv(VecEnv):
 
     def __init__(self, env: str | gym.vector.VectorEnv, n_envs: int | None = 16,
                  seed: int | None = None, filter: SafetyFilter | None = None,
-                 override_penalty: float = 0.0, **make_kwargs: Any):
+                 override_penalty: float = 0.0, cost_penalty: float = 0.0,
+                 **make_kwargs: Any):
         if isinstance(env, str):
             if n_envs is None or int(n_envs) < 1:
                 raise ValueError(f"n_envs must be >= 1, got {n_envs}")
@@ -105,10 +108,13 @@ class NativeVecEnv(VecEnv):
                                  f"{(filter.dt, filter.integrator, filter.substeps)} is not the "
                                  f"env's {(base.task.dt, base.integrator, base.substeps)}: build it "
                                  "with SafetyFilter.for_env(env, ...)")
-        if not (np.isfinite(override_penalty) and override_penalty >= 0):
-            raise ValueError(f"override_penalty must be finite and >= 0, got {override_penalty}")
+        for name, value in (("override_penalty", override_penalty),
+                            ("cost_penalty", cost_penalty)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
         self.venv, self._base, self.filter = env, base, filter
         self.override_penalty = float(override_penalty)
+        self.cost_penalty = float(cost_penalty)
         self.system = base.system
         self.device = getattr(base, "device", torch.device("cpu"))
         super().__init__(env.num_envs, base.single_observation_space, base.single_action_space)
@@ -147,7 +153,7 @@ class NativeVecEnv(VecEnv):
         obs, _ = self.venv.reset(seed=seed, options=options)
         if hasattr(self, "_options"):
             self._reset_options()
-        self._start_certified = self._classify(np.asarray(obs))
+        self._start_certified = self._classify(self._base.states)
         self._reset_seeds()
         self.plan_elapsed.fill_(float("nan"))
         self._steps[:] = 0
@@ -159,7 +165,8 @@ class NativeVecEnv(VecEnv):
         return np.asarray(obs, dtype=np.float32)
 
     def _classify(self, states: np.ndarray) -> np.ndarray:
-        """``[R, n] -> [R]`` object array: whether each start lies in the filter's certified set
+        """``[R, n] -> [R]`` object array: whether each start state (the env's state, which an
+        observation may extend, e.g. Air3D's) lies in the filter's certified set
         (:func:`safety_filter.integrations.starts.in_certified_set` at the certified level), None
         unfiltered."""
         if self.filter is None:
@@ -254,13 +261,13 @@ class NativeVecEnv(VecEnv):
                                       "interventions": ep["interventions"], "success": success,
                                       "start_certified": self._start_certified[i]})
             obs[rows] = self._base.reset_rows(rows)
-            self._start_certified[rows] = self._classify(obs[rows])
+            self._start_certified[rows] = self._classify(self._base.states[rows])
             self.plan_elapsed[torch.as_tensor(rows, device=self.device)] = float("nan")
             self._steps[rows] = 0
             self._ret[rows] = self._cost[rows] = 0.0
             self._active[rows] = 0
             self._t0[rows] = now
-        learner_reward = reward - self.override_penalty * active
+        learner_reward = reward - self.override_penalty * active - self.cost_penalty * cost
         return obs, learner_reward.astype(np.float32), dones, infos
 
     def close(self) -> None:
@@ -303,7 +310,7 @@ class NativeVecEnv(VecEnv):
 def filtered_vec_env(env_id: str, n_envs: int, value_function: ValueFunction, certificate: Any,
                      margin: float | None = None, seed: int | None = None,
                      override_penalty: float = 0.0, make_kwargs: dict | None = None,
-                     **filter_kwargs: Any) -> NativeVecEnv:
+                     cost_penalty: float = 0.0, **filter_kwargs: Any) -> NativeVecEnv:
     """``NativeVecEnv(env_id, n_envs, seed, filter=SafetyFilter.for_env(env, value_function,
     certificate, margin, **filter_kwargs))``: ``filter_kwargs`` (``mode``, ``band``, ``trust``,
     and whatever options the core grows) go to :meth:`SafetyFilter.for_env` unchanged, with the
@@ -312,7 +319,8 @@ def filtered_vec_env(env_id: str, n_envs: int, value_function: ValueFunction, ce
     venv = gym.make_vec(env_id, num_envs=int(n_envs), vectorization_mode="vector_entry_point",
                         **(make_kwargs or {}))
     core = SafetyFilter.for_env(venv, value_function, certificate, margin, **filter_kwargs)
-    return NativeVecEnv(venv, int(n_envs), seed, filter=core, override_penalty=override_penalty)
+    return NativeVecEnv(venv, int(n_envs), seed, filter=core, override_penalty=override_penalty,
+                        cost_penalty=cost_penalty)
 
 
 class SafetyStatsCallback(BaseCallback):
