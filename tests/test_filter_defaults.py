@@ -25,7 +25,7 @@ import hj_envs  # noqa: F401  (registers the env ids)
 from hj_envs.ground_truth import load_ground_truth
 from safety_filter import SafetyFilter, SafetyFilterWrapper, VectorSafetyFilterWrapper
 from safety_filter.evaluation.demo import pursuit_policy
-from safety_filter.filtering.core import MARGIN_SAMPLES
+from safety_filter.filtering.core import DEFAULT_PLAN_CHECK, MARGIN_SAMPLES, PLAN_PACE
 from safety_filter.integrations.starts import sample_certified_starts
 
 torch.set_num_threads(1)
@@ -122,7 +122,7 @@ def _config(core: SafetyFilter) -> tuple:
             core.dt, core.integrator, core.substeps)
 
 
-def test_every_entry_point_has_the_same_defaults():
+def test_every_entry_point_has_the_same_defaults(grid):
     """The signatures themselves: margin None (derived) and the core's other defaults, at the
     single and vector wrappers, filtered_vec_env, train_agent, SafetyFilter.for_env, and the
     ``--margin`` flags of ``hjr demo`` and ``hjr rl``."""
@@ -132,9 +132,13 @@ def test_every_entry_point_has_the_same_defaults():
 
     core = inspect.signature(SafetyFilter.for_env).parameters
     want = {k: core[k].default for k in ("margin", "mode", "band", "gamma", "hold", "anticipate",
-                                         "plan_check", "margin_samples", "margin_seed", "trust")}
+                                         "plan_check", "plan_pace", "margin_samples",
+                                         "margin_seed", "trust")}
     assert want["margin"] is None and want["margin_samples"] == MARGIN_SAMPLES
-    assert want["trust"] == "default" and want["mode"] == "switch" and want["plan_check"] == 0
+    assert want["trust"] == "default" and want["mode"] == "switch"
+    assert want["plan_check"] is None and want["plan_pace"] == PLAN_PACE
+    # None: plan checks on for avoid filters, off for reach filters
+    assert SafetyFilter(grid, LEVEL, dt=0.05).plan_check == DEFAULT_PLAN_CHECK == 2
     for fn in (SafetyFilter.__init__, VectorSafetyFilterWrapper.__init__):
         params = inspect.signature(fn).parameters
         assert {k: params[k].default for k in want} == want, fn.__qualname__
@@ -142,7 +146,7 @@ def test_every_entry_point_has_the_same_defaults():
         params = inspect.signature(fn).parameters
         assert params["margin"].default is None, fn.__qualname__
         assert any(p.kind is p.VAR_KEYWORD for p in params.values())  # the rest: the core's
-    assert _demo_args().margin is None and _demo_args().plan_check == 0 and _demo_args().band
+    assert _demo_args().margin is None and _demo_args().plan_check is None and _demo_args().band
     parser = argparse.ArgumentParser()
     rl_cmd.register(parser.add_subparsers())
     assert parser.parse_args(["rl"]).margin is None

@@ -188,8 +188,9 @@ def test_avoid_filter_runs_the_verified_time_varying_backup_plan():
         name="rotating")
     dt, T = env.task.dt, system.horizon
     # level 100: no action ever passes and no state is certified (V(x, T) is about 50), so the
-    # plan runs to its end, then applies tau = T (expired, no restart) on every later step
-    filtered = SafetyFilterWrapper(env, vf, 100.0, margin=0.0)
+    # plan runs to its end, then applies tau = T (expired, no restart) on every later step;
+    # without plan checks (with them, a plan whose simulation passes restarts instead)
+    filtered = SafetyFilterWrapper(env, vf, 100.0, margin=0.0, plan_check=0)
     filtered.reset(seed=0)
     taus = []
     for _ in range(25):
@@ -232,7 +233,8 @@ def test_expired_backup_plan_restarts_from_a_certified_state(float_path):
                                 + x[:, 1] * torch.sin(2 * math.pi * tau) + 50.0),
         name="circling")
     # level 45, margin 20: no action passes (V is about 50 < 65), every state is certified (> 45)
-    filtered = SafetyFilterWrapper(env, vf, 45.0, margin=20.0, float_path=float_path)
+    filtered = SafetyFilterWrapper(env, vf, 45.0, margin=20.0, float_path=float_path,
+                                   plan_check=0)  # the restart rule itself, without plan checks
     filtered.reset(seed=0, options={"state": np.array([-0.5, 0.5])})  # the circle stays inside
     taus = []
     for _ in range(2 * n_plan + 3):
@@ -245,7 +247,8 @@ def test_expired_backup_plan_restarts_from_a_certified_state(float_path):
     assert filtered.restarts == 2 and filtered.expired_steps == 0
     # the core on given rows: an expired plan (s = T) from a certified state restarts, from an
     # uncertified one it runs tau = T and keeps its elapsed time; a running plan is untouched
-    core = SafetyFilter(vf, 45.0, margin=20.0, dt=dt)
+    # (without plan checks: with them, a plan whose simulation passes restarts anywhere)
+    core = SafetyFilter(vf, 45.0, margin=20.0, dt=dt, plan_check=0)
     x = torch.tensor([[0.0, 0.0], [-20.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
     a = torch.zeros(3, 2)
     elapsed = torch.tensor([T, T, 0.5], dtype=torch.float64)
@@ -279,7 +282,7 @@ def test_backup_plan_saves_a_state_the_stationary_policy_loses(monkeypatch):
 
     def episode():
         env = SafetyFilterWrapper(gym.make("hj_envs/MultiVehicleCollision-v0"), vf, cert,
-                                  margin=0.02)
+                                  margin=0.02, plan_check=0)  # the plan alone, unchecked
         return run_episodes(env, pursuit_policy(env), episodes=1, seed=18)
 
     assert episode().failures == 0

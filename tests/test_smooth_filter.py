@@ -98,9 +98,10 @@ def test_smooth_changes_only_where_switch_does_and_never_more(avoid_model, plans
     does not correct gets switch mode's backup action bit for bit, with switch mode's plan."""
     vf, cert = avoid_model
     venv = _venv(1)
+    # the modes' own rules, without plan checks (a rescue would change rows in either mode)
     smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", hold=hold,
-                                  anticipate=0)
-    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
+                                  anticipate=0, plan_check=0)
+    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02, plan_check=0)
     assert smooth.hold == hold and switch.hold is None and switch.anticipate is None
     default = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth")
     assert (default.hold, default.anticipate) == (6, 2)
@@ -140,8 +141,9 @@ def test_anticipation_acts_where_the_held_action_fails_and_keeps_the_guarantee(a
     look-ahead check or is the backup plan's action bit for bit (switch mode's guarantee)."""
     vf, cert = avoid_model
     venv = _venv(1)
-    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", anticipate=2)
-    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02)
+    smooth = SafetyFilter.for_env(venv, vf, cert, margin=0.02, mode="smooth", anticipate=2,
+                                  plan_check=0)
+    switch = SafetyFilter.for_env(venv, vf, cert, margin=0.02, plan_check=0)
     x, a = _band_states(vf, lo=0.0, hi=0.2, pool=16384)
     rng = np.random.default_rng(2)
     elapsed = None

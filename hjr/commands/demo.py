@@ -45,7 +45,7 @@ def _check_args(args: argparse.Namespace) -> None:
                        f"{args.certify_episodes:g}")
     if not 0 < args.beta < 1:
         raise CLIError(f"--beta must be in (0, 1), got {args.beta:g}")
-    if args.plan_check < 0:
+    if args.plan_check is not None and args.plan_check < 0:
         raise CLIError(f"--plan-check must be >= 0 (plan horizons simulated), got {args.plan_check}")
     if args.plan_check and args.model in REACH_MODELS:
         raise CLIError(f"--plan-check applies to the avoid models, not {args.model}")
@@ -271,9 +271,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--band", action=argparse.BooleanOptionalAction, default=True,
                    help="use the shipped band certificate's level inside the band where it "
                         "raised it (default on)")
-    p.add_argument("--plan-check", type=int, default=0, metavar="H",
-                   help="avoid models: simulate each backup plan as it starts for H horizons and "
-                        "rescue the rows whose plan fails (default 0: off)")
+    p.add_argument("--plan-check", type=int, default=None, metavar="H",
+                   help="avoid models: simulate each backup plan for H horizons ahead of it and "
+                        "rescue the rows whose plan fails (default: the filter's, 2 for avoid "
+                        "models; 0: off)")
     p.add_argument("--out", default="demo.png",
                    help="PNG of the paths (default demo.png; '' for none; an existing file is "
                         "refused unless --force)")

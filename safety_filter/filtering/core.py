@@ -44,7 +44,10 @@ Defaults, the same at every entry point (:class:`SafetyFilter`, :meth:`SafetyFil
 the single and vector wrappers, :func:`~safety_filter.integrations.sb3.filtered_vec_env`,
 ``train_agent``, ``hjr demo`` and ``hjr rl``): ``margin=None`` (derived,
 :meth:`SafetyFilter.default_margin`), ``mode="switch"``, ``band=None`` (the certificate's band,
-else its shipped band file), ``plan_check=0``, smooth mode's ``hold=SMOOTH_HOLD`` and
+else its shipped band file), ``plan_check=None`` (``DEFAULT_PLAN_CHECK = 2`` horizons for avoid
+filters on systems without a disturbance input, 0 for reach filters and disturbance systems),
+``plan_pace=PLAN_PACE`` (plan checks run ahead of each plan on systems
+without a disturbance input, :mod:`safety_filter.filtering.ahead`), smooth mode's ``hold=SMOOTH_HOLD`` and
 ``anticipate=SMOOTH_ANTICIPATE``, barrier mode's ``gamma=DEFAULT_GAMMA_DT / dt``,
 ``margin_samples=MARGIN_SAMPLES``, ``margin_seed=0``, ``trust="default"``
 (:mod:`safety_filter.trust.policy`).
@@ -73,6 +76,7 @@ import torch
 from hj_envs.integrators import INTEGRATORS
 from hj_envs.system import ControlAffineSystem
 from hj_envs.value import ValueFunction
+from safety_filter.filtering.ahead import PLAN_PACE, PlanShadows
 from safety_filter.filtering.barrier import DEFAULT_GAMMA_DT, BarrierMode
 from safety_filter.filtering.info import FilterInfo
 from safety_filter.filtering.levels import (
@@ -86,17 +90,23 @@ from safety_filter.filtering.plans import PLAN_EXPIRY_RTOL, PlanChecks
 from safety_filter.filtering.smooth import SMOOTH_ANTICIPATE, SMOOTH_HOLD, SmoothMode
 from safety_filter.trust.policy import resolve_trust
 
-__all__ = ["DEFAULT_GAMMA_DT", "FilterInfo", "MARGIN_SAMPLES", "MODES", "SafetyFilter",
-           "delta_from_certificate", "filter_levels", "require_env_system"]
+__all__ = ["DEFAULT_GAMMA_DT", "DEFAULT_PLAN_CHECK", "FilterInfo", "MARGIN_SAMPLES", "MODES",
+           "PLAN_PACE", "SafetyFilter", "delta_from_certificate", "filter_levels",
+           "require_env_system"]
 
 MODES = ("switch", "smooth", "barrier")
 #: samples of the recovered set behind the derived default margin (:meth:`SafetyFilter.default_margin`)
 MARGIN_SAMPLES = 4096
+#: plan horizons simulated by an avoid filter's plan checks when ``plan_check`` is not given
+#: (``None``) and the system has no disturbance input; reach filters take 0 (a reach plan runs to
+#: the task's deadline), and so do disturbance systems (their check is synchronous, against
+#: every member of the plan adversary family, and did not change Air3D's failures)
+DEFAULT_PLAN_CHECK = 2
 
 
 def _check_options(mode: str, margin: float | None, integrator: str, substeps: int, dt: float,
                    gamma: float | None, hold: int | None, anticipate: int | None,
-                   plan_check: int) -> None:
+                   plan_check: int, plan_pace: int) -> None:
     """``ValueError`` naming the first bad :class:`SafetyFilter` option."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -123,9 +133,12 @@ def _check_options(mode: str, margin: float | None, integrator: str, substeps: i
     if isinstance(plan_check, bool) or int(plan_check) != plan_check or plan_check < 0:
         raise ValueError(f"plan_check must be an integer >= 0 (plan horizons simulated), "
                          f"got {plan_check!r}")
+    if isinstance(plan_pace, bool) or int(plan_pace) != plan_pace or plan_pace < 0:
+        raise ValueError(f"plan_pace must be an integer >= 0 (shadow steps per filter call; "
+                         f"0: check each plan when it starts), got {plan_pace!r}")
 
 
-class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
+class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks, PlanShadows):
     """The safety filter on batches of states, in three modes.
 
     **switch** (least restrictive; module docstring for the rule): the agent's action passes
@@ -174,9 +187,15 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
         anticipate: smooth mode only (integer ``>= 0``, default ``SMOOTH_ANTICIPATE``): the agent
             steps after the look-ahead, with its action held, that must pass too for the row to
             be left alone; 0: act exactly where switch mode acts.
-        plan_check: avoid filters, any mode (integer ``>= 0``, default 0: off): simulate every
-            backup plan as it starts, for this many plan horizons, and rescue the rows whose plan
-            fails (:meth:`check_plans`).
+        plan_check: avoid filters, any mode (integer ``>= 0``; default None: ``DEFAULT_PLAN_CHECK``
+            = 2 for avoid filters without a disturbance input, 0 for reach filters and
+            disturbance systems; 0: off): simulate every backup plan for this many
+            plan horizons and rescue the rows whose plan fails (:meth:`check_plans`).
+        plan_pace: with plan checks on a system without a disturbance input (integer ``>= 0``,
+            default ``PLAN_PACE`` = 2): the plan's simulation runs ahead of it, half a horizon
+            when it starts and this many steps per call after
+            (:mod:`safety_filter.filtering.ahead`); 0: the whole simulation on the step each plan
+            starts (:meth:`check_plans`). Disturbance systems always check at the start.
         margin_samples, margin_seed: the derived margin's sample count and seed.
         trust: ``"default"``, ``"strict"`` or ``"none"``: the trust policy on the certificate's
             and band file's signatures (:mod:`safety_filter.trust.policy`).
@@ -188,18 +207,22 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
                  margin: float | None = None, mode: str = "switch", *, dt: float,
                  integrator: str = "rk4", substeps: int = 1, band: Any = None,
                  gamma: float | None = None, hold: int | None = None,
-                 anticipate: int | None = None, plan_check: int = 0,
-                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0,
-                 trust: Any = "default"):
+                 anticipate: int | None = None, plan_check: int | None = None,
+                 plan_pace: int = PLAN_PACE, margin_samples: int = MARGIN_SAMPLES,
+                 margin_seed: int = 0, trust: Any = "default"):
+        self.system: ControlAffineSystem = value_function.system
+        if plan_check is None:  # on for deterministic avoid filters (module docstring)
+            plan_check = (DEFAULT_PLAN_CHECK if self.system.mode == "avoid"
+                          and self.system.disturbance_set is None else 0)
         _check_options(mode, margin, integrator, substeps, dt, gamma, hold, anticipate,
-                       plan_check)
+                       plan_check, plan_pace)
         self.trust = resolve_trust(trust)
         self.value_function = value_function
-        self.system: ControlAffineSystem = value_function.system
         if plan_check and self.system.mode != "avoid":
             raise ValueError("plan_check applies to avoid filters (a reach plan runs to the "
                              "task's deadline, not for a fixed horizon)")
         self.plan_check = int(plan_check)
+        self.plan_pace = int(plan_pace)
         if mode != "switch" and type(self.system.control_set).__name__ != "Box":
             raise ValueError(f"mode={mode!r} needs a box control set, {self.system.name} has "
                              f"{type(self.system.control_set).__name__}")
@@ -246,9 +269,9 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
     def for_env(cls, env: Any, value_function: ValueFunction, certificate: Any,
                 margin: float | None = None, mode: str = "switch", band: Any = None, *,
                 gamma: float | None = None, hold: int | None = None,
-                anticipate: int | None = None, plan_check: int = 0,
-                margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0,
-                trust: Any = "default") -> SafetyFilter:
+                anticipate: int | None = None, plan_check: int | None = None,
+                plan_pace: int = PLAN_PACE, margin_samples: int = MARGIN_SAMPLES,
+                margin_seed: int = 0, trust: Any = "default") -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
         base = env.unwrapped
@@ -259,7 +282,7 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
         require_env_system("value function", value_function.system, base.system)
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
-                   hold=hold, anticipate=anticipate, plan_check=plan_check,
+                   hold=hold, anticipate=anticipate, plan_check=plan_check, plan_pace=plan_pace,
                    margin_samples=margin_samples, margin_seed=margin_seed, trust=trust)
 
     # ------------------------------------------------------------------ pieces
@@ -310,10 +333,21 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks):
 
     # ------------------------------------------------------------------ the filter
     def filter(self, states: torch.Tensor, actions: torch.Tensor, time_left: torch.Tensor | None
-               = None, plan_elapsed: torch.Tensor | None = None) -> tuple[torch.Tensor, FilterInfo]:
+               = None, plan_elapsed: torch.Tensor | None = None,
+               row_ids: torch.Tensor | None = None) -> tuple[torch.Tensor, FilterInfo]:
         """Filter ``B`` rows: ``states [B, n]``, ``actions [B, m]``, ``time_left [B]`` (seconds to
         each row's deadline; needed for reach, ignored for avoid), ``plan_elapsed [B]`` (from the
-        previous call's info; None or NaN: no plan). Returns ``(applied [B, m] float32, info)``."""
+        previous call's info; None or NaN: no plan), ``row_ids [B]`` (distinct integers ``>= 0``
+        naming each row across calls, e.g. a vector env's row indices when only some rows are
+        filtered; default: the position in the batch): the key of each row's plan shadow
+        (:mod:`safety_filter.filtering.ahead`). Returns ``(applied [B, m] float32, info)``."""
+        if row_ids is not None:
+            row_ids = torch.as_tensor(row_ids, dtype=torch.long, device=states.device)
+            if row_ids.shape != (states.shape[0],) or (row_ids.numel() and (
+                    int(row_ids.min()) < 0 or row_ids.unique().numel() != row_ids.numel())):
+                raise ValueError(f"row_ids must be {states.shape[0]} distinct integers >= 0, "
+                                 f"got {row_ids.tolist()[:8]}")
+        self._row_ids = row_ids
         if not isinstance(states, torch.Tensor) or states.ndim != 2 \
                 or states.shape[1] != self.system.state_dim:
             shape = tuple(states.shape) if hasattr(states, "shape") else type(states).__name__

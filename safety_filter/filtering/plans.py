@@ -150,25 +150,32 @@ class PlanChecks:
         info.plan_elapsed[revive] = self.dt
         bad = rows[~ok]
         if bad.numel():
-            xb = states[bad]
-            done = torch.zeros(bad.numel(), dtype=torch.bool, device=states.device)
-            for cand in self.rescue_candidates(info.applied_action[bad]):
-                todo = torch.nonzero(~done).flatten()
-                if not todo.numel():
-                    break
-                good = self._rescue_passes(xb[todo], self.control_of(cand[todo]))
-                sel = todo[good]
-                info.applied_action[bad[sel]] = cand[sel]
-                done[sel] = True
-            nan = float("nan")
-            saved = bad[done]
-            info.rescued[saved] = True
-            info.plan_elapsed[saved] = nan
-            info.backup_tau[saved] = nan
-            info.restarted[saved] = False
-            info.expired[saved] = False
-            info.plan_unsafe[bad[~done]] = True
+            self._rescue_rows(states, bad, info)
         return info
+
+    def _rescue_rows(self, states: torch.Tensor, bad: torch.Tensor, info: FilterInfo) -> None:
+        """Rescue the rows ``bad`` (``[R]``) whose plan fails: apply the first of
+        :meth:`rescue_candidates` that :meth:`_rescue_passes`, drop the plan and mark the row
+        ``rescued``; rows where none passes keep the backup and are marked ``plan_unsafe``."""
+        # every candidate of every row in one batch (one simulation instead of one per
+        # candidate); the first passing candidate of each row is applied, as if tried in order
+        cands = self.rescue_candidates(info.applied_action[bad])
+        r = bad.numel()
+        xs = states[bad].repeat(len(cands), 1)
+        us = self.control_of(torch.cat(cands, 0))
+        good = self._rescue_passes(xs, us).reshape(len(cands), r)
+        done = good.any(0)
+        first = good.to(torch.int8).argmax(0)  # the first True per row (0 where none)
+        pick = torch.stack(cands, 0)[first, torch.arange(r, device=states.device)]
+        info.applied_action[bad[done]] = pick[done]
+        nan = float("nan")
+        saved = bad[done]
+        info.rescued[saved] = True
+        info.plan_elapsed[saved] = nan
+        info.backup_tau[saved] = nan
+        info.restarted[saved] = False
+        info.expired[saved] = False
+        info.plan_unsafe[bad[~done]] = True
 
     def _rescue_passes(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """``[R]`` bool: the next state is out of the target and its plan passes, for every
@@ -190,4 +197,8 @@ class PlanChecks:
 
     def _checked(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
                  ) -> FilterInfo:
-        return self.check_plans(states, elapsed, info) if self.plan_check else info
+        if not self.plan_check:
+            return info
+        if self._corners is None and self.plan_pace:
+            return self.check_plans_ahead(states, elapsed, info)
+        return self.check_plans(states, elapsed, info)

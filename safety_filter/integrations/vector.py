@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from hj_envs.value import ValueFunction
-from safety_filter.filtering.core import MARGIN_SAMPLES, SafetyFilter
+from safety_filter.filtering.core import MARGIN_SAMPLES, PLAN_PACE, SafetyFilter
 from safety_filter.filtering.info import FilterInfo
 
 __all__ = ["VectorSafetyFilterWrapper", "run_first_episodes", "vector_pursuit_policy"]
@@ -90,14 +90,15 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
     def __init__(self, env: gym.vector.VectorEnv, value_function: ValueFunction, certificate: Any,
                  margin: float | None = None, band: Any = None, mode: str = "switch", *,
                  gamma: float | None = None, hold: int | None = None,
-                 anticipate: int | None = None, plan_check: int = 0,
-                 margin_samples: int = MARGIN_SAMPLES, margin_seed: int = 0,
-                 trust: Any = "default"):
+                 anticipate: int | None = None, plan_check: int | None = None,
+                 plan_pace: int = PLAN_PACE, margin_samples: int = MARGIN_SAMPLES,
+                 margin_seed: int = 0, trust: Any = "default"):
         base = _check_vector_env(env)
         super().__init__(env)
         self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
                                            gamma=gamma, hold=hold, anticipate=anticipate,
-                                           plan_check=plan_check, margin_samples=margin_samples,
+                                           plan_check=plan_check, plan_pace=plan_pace,
+                                           margin_samples=margin_samples,
                                            margin_seed=margin_seed, trust=trust)
         self.margin_source = self.filter.margin_source
         self.value_function = value_function
@@ -158,7 +159,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
                                      device=self.device)
             time_left = torch.as_tensor(self._time_left()[live], device=self.device)
             out, info = core.filter(states, agent[live].to(self.device), time_left,
-                                    self.plan_elapsed[idx])
+                                    self.plan_elapsed[idx], row_ids=idx)
             info: FilterInfo
             applied[live] = out.cpu()
             active[live] = info.active.cpu().numpy()
