@@ -22,7 +22,8 @@ Rows: ``windy-car`` (the shipped ``dubins3d-avoid-wind`` model and certificate, 
 agent that steers at the goal behind the obstacle, grid ``runs/d3a-wind-gt101.npz`` made by
 ``hjr ground-truth dubins3d-avoid-wind --grid 101``); ``air3d`` (the shipped ``air3d`` model and
 certificate, an evader that steers at its waypoint, grid ``runs/air3d-gt101.npz`` made by
-``hjr ground-truth air3d --grid 101``).
+``hjr ground-truth air3d --grid 101``); ``air3d-w128ad`` (the unshipped width-128 candidate in
+``benchmarks/models/air3d-w128ad/`` with its own unsigned certificate, the same agent and grid).
 
     python benchmarks/disturbance_filter_demo.py --rows windy-car air3d   # bench-results/...
 """
@@ -61,6 +62,10 @@ def _row(name: str):
     if name == "air3d":
         vf, cert = load_verified("air3d")
         return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
+    if name == "air3d-w128ad":  # the unshipped width-128 candidate and its own certificate
+        vf = load_value_function(ROOT / "benchmarks/models/air3d-w128ad/model.json")
+        cert = read_certificate(ROOT / "benchmarks/models/air3d-w128ad/certificate.json", vf)
+        return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
     # air3d-cpu: the unshipped cpu-preset network and its own certificate (earlier rows)
     vf = load_value_function(ROOT / "runs/air3d/model.json")
     cert = read_certificate(ROOT / "runs/air3d-cert.json", vf)
@@ -87,7 +92,7 @@ def task_starts_in_set(env_id: str, vf, cert, n: int, seed: int) -> tuple[np.nda
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rows", nargs="+", default=["windy-car", "air3d"],
-                   choices=["windy-car", "air3d", "air3d-cpu"])
+                   choices=["windy-car", "air3d", "air3d-cpu", "air3d-w128ad"])
     p.add_argument("--episodes", type=int, default=4096)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plan-check", type=int, default=0,
