@@ -45,12 +45,6 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _output import add_out_argument, merge_row  # noqa: E402
 
 
-def _evader(obs: np.ndarray) -> np.ndarray:
-    """Air3D: steer at the waypoint (``obs[:, 3:5]``, the evader's frame), ignore the pursuer."""
-    o = np.asarray(obs, dtype=np.float64)
-    return np.clip(3.0 * np.arctan2(o[:, 4], o[:, 3]), -1.0, 1.0)[:, None].astype(np.float32)
-
-
 def _row(name: str):
     from safety_filter.trust.shipped import load_verified
     from safety_filter.verification.result import read_certificate
@@ -58,18 +52,18 @@ def _row(name: str):
 
     if name == "windy-car":
         vf, cert = load_verified("dubins3d-avoid-wind")
-        return vf, cert, "hj_envs/Dubins3DAvoidWind-v0", "runs/d3a-wind-gt101.npz", None
+        return vf, cert, "hj_envs/Dubins3DAvoidWind-v0", "runs/d3a-wind-gt101.npz"
     if name == "air3d":
         vf, cert = load_verified("air3d")
-        return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
+        return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz"
     if name == "air3d-w128ad":  # the unshipped width-128 candidate and its own certificate
         vf = load_value_function(ROOT / "benchmarks/models/air3d-w128ad/model.json")
         cert = read_certificate(ROOT / "benchmarks/models/air3d-w128ad/certificate.json", vf)
-        return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
+        return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz"
     # air3d-cpu: the unshipped cpu-preset network and its own certificate (earlier rows)
     vf = load_value_function(ROOT / "runs/air3d/model.json")
     cert = read_certificate(ROOT / "runs/air3d-cert.json", vf)
-    return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz", _evader
+    return vf, cert, "hj_envs/Air3D-v0", "runs/air3d-gt101.npz"
 
 
 def task_starts_in_set(env_id: str, vf, cert, n: int, seed: int) -> tuple[np.ndarray, float]:
@@ -110,7 +104,7 @@ def main(argv=None) -> int:
     from safety_filter.integrations.vector import run_first_episodes, vector_pursuit_policy
 
     for name in args.rows:
-        vf, cert, env_id, grid_path, agent = _row(name)
+        vf, cert, env_id, grid_path = _row(name)
         grid = load_ground_truth(ROOT / grid_path)
         starts = sample_certified_starts(vf, cert, args.episodes, args.seed)
         task_in, acceptance = task_starts_in_set(env_id, vf, cert, args.episodes, args.seed)
@@ -128,7 +122,7 @@ def main(argv=None) -> int:
                                    vectorization_mode="vector_entry_point", **kw)
                 if filtered:
                     env = VectorSafetyFilterWrapper(env, vf, cert, plan_check=args.plan_check)
-                policy = agent or vector_pursuit_policy(env)
+                policy = vector_pursuit_policy(env)  # Air3D: the evader at its waypoint
                 for where, options in (("", {"state": starts}), ("task_", None),
                                        ("taskin_", {"state": task_in})):
                     t0 = time.perf_counter()

@@ -59,22 +59,16 @@ from safety_filter.integrations.vector import (  # noqa: E402
 )
 from safety_filter.trust.shipped import load_verified  # noqa: E402
 
-#: shipped model -> (env id, mode)
+#: shipped model -> env id
 MODELS = {
-    "dubins3d-avoid": ("hj_envs/Dubins3DAvoid-v0", "avoid"),
-    "multi-vehicle-collision": ("hj_envs/MultiVehicleCollision-v0", "avoid"),
-    "dubins3d-avoid-wind": ("hj_envs/Dubins3DAvoidWind-v0", "avoid"),
-    "air3d": ("hj_envs/Air3D-v0", "avoid"),
-    "dubins3d-reach": ("hj_envs/Dubins3DReach-v0", "reach"),
-    "rocket-landing": ("hj_envs/RocketLanding-v0", "reach"),
+    "dubins3d-avoid": "hj_envs/Dubins3DAvoid-v0",
+    "multi-vehicle-collision": "hj_envs/MultiVehicleCollision-v0",
+    "dubins3d-avoid-wind": "hj_envs/Dubins3DAvoidWind-v0",
+    "air3d": "hj_envs/Air3D-v0",
+    "dubins3d-reach": "hj_envs/Dubins3DReach-v0",
+    "rocket-landing": "hj_envs/RocketLanding-v0",
 }
 AGENTS = ("zero", "random", "greedy")
-
-
-def _evader(obs: np.ndarray) -> np.ndarray:
-    """Air3D: steer at the waypoint (``obs[:, 3:5]``, the evader's frame), ignore the pursuer."""
-    o = np.asarray(obs, dtype=np.float64)
-    return np.clip(3.0 * np.arctan2(o[:, 4], o[:, 3]), -1.0, 1.0)[:, None].astype(np.float32)
 
 
 def agent(kind: str, env: gym.vector.VectorEnv, seed: int = 0):
@@ -85,11 +79,6 @@ def agent(kind: str, env: gym.vector.VectorEnv, seed: int = 0):
     if kind == "random":
         rng = np.random.default_rng(seed)
         return lambda obs: rng.uniform(-1, 1, (obs.shape[0], m)).astype(np.float32)
-    name = env.unwrapped.system.name
-    if name == "air3d":
-        return _evader
-    if not list(env.unwrapped.task.goals()):  # e.g. the reach tasks: no goal to steer at
-        return None
     try:
         return vector_pursuit_policy(env)
     except ValueError:
@@ -157,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
                                    "platform": platform.platform(), "torch": torch.__version__,
                                    "starts": "sample_certified_starts(seed=0)"})
     for name in args.models:
-        env_id, mode = MODELS[name]
+        env_id = MODELS[name]
         vf, cert = load_verified(name)
+        mode = vf.system.mode
         starts = sample_certified_starts(vf, cert, args.episodes, 0)
         checked = mode == "avoid" and vf.system.disturbance_set is None  # plan checks by default
         settings = {"before": 0, "defaults": None} if checked else {"defaults": None}

@@ -23,10 +23,10 @@ where the plan starts; ``p`` counts env steps, ``p = K`` is the restart):
   shadow's state for this plan step (``|x - x_p| <= SHADOW_ATOL`` in every coordinate). A plan
   that starts, or a row whose state does not match (another caller, a disturbance, a reset),
   starts a new shadow at its state;
-* every call advances the head by ``r`` steps (``2 r`` where the shadow starts), never past
-  ``p + H K``: one batched value-and-gradient call per step of advance, for the rows that need
-  it. With ``r >= 2`` the head reaches ``2 K`` by the time the plan reaches ``K``, so the horizon
-  after a restart is simulated before the restart happens;
+* every call advances the head by ``r`` steps (``ceil(SHADOW_BURST K)``, half a horizon, where
+  the shadow starts), never past ``p + H K``: one batched value-and-gradient call per step of
+  advance, for the rows that need it. With ``r >= 2`` the head reaches ``2 K`` by the time the
+  plan reaches ``K``, so the horizon after a restart is simulated before the restart happens;
 * a shadow that enters the target set (``l <= 0``) at its head ``h > p`` is a plan that will fail
   at step ``h`` if it keeps running: the rescue of the synchronous check runs at once, ``h - p``
   steps ahead of the failure (the first candidate action whose next state is out of the target
@@ -39,9 +39,9 @@ where the plan starts; ``p`` counts env steps, ``p = K`` is the restart):
 What it adds, for a deterministic env whose step the filter simulates (the env's integrator and
 ``dt``): no plan reaches a restart without its next horizon simulated safe, and a failure
 inside the first horizon is seen ``h - p`` steps ahead, where ``h - p`` grows by ``r - 1`` steps
-per step of the plan (it is ``2 r`` steps on the step the plan starts; the synchronous check
-sees it at once). The episode-long statement is therefore: every row keeps a plan that is safe
-by computation for at least the steps its shadow has simulated, except the rows marked
+per step of the plan (it is half a horizon on the step the plan starts; the synchronous check
+sees the whole ``H`` horizons at once). The episode-long statement is therefore: every row keeps
+a plan that is safe by computation for at least the steps its shadow has simulated, except the rows marked
 ``plan_unsafe``. Systems with a disturbance input keep the synchronous check (the state the env
 reaches depends on the disturbance, so no single simulation is the plan's future).
 """
@@ -66,7 +66,8 @@ SHADOW_BURST = 0.5
 
 class PlanShadows:
     """The shadow plan checks of :class:`~safety_filter.filtering.core.SafetyFilter` (module
-    docstring): a mixin that keeps one shadow per row of the last batch it filtered."""
+    docstring): a mixin that keeps one shadow per row id (``SafetyFilter.filter``'s ``row_ids``,
+    by default the position in the batch)."""
 
     def _shadow_buffers(self, states: torch.Tensor, slots: int) -> dict:
         """The shadow buffers (one slot per row id, at least ``slots``) for states like
@@ -143,39 +144,30 @@ class PlanShadows:
         if ids is None:
             ids = torch.arange(b, device=states.device)
         sh = self._shadow_buffers(states, int(ids.max()) + 1 if b else 0)
-        # work on the batch's own slots, then write them back
-        own = {key: v[ids].clone() for key, v in sh.items()}
-        self._ahead_batch(own, states, elapsed, info)
-        for key, v in own.items():
-            sh[key][ids] = v
-        return info
-
-    def _ahead_batch(self, sh: dict, states: torch.Tensor, elapsed: torch.Tensor,
-                     info: FilterInfo) -> None:
-        """:meth:`check_plans_ahead` on the batch's shadow slots ``sh`` (row ``i``: slot ``i``)."""
         k_plan, h_max = self.plan_steps(), self.plan_check * self.plan_steps()
         on_plan = torch.isfinite(info.backup_tau)
-        sh["live"] &= on_plan
-        sh["failed"] &= on_plan
-        rows = torch.nonzero(on_plan).flatten()
+        off = ids[~on_plan]  # rows off a plan drop their shadow
+        sh["live"][off] = False
+        sh["failed"][off] = False
+        sh["next_elapsed"][off] = float("nan")
+        rows = torch.nonzero(on_plan).flatten()  # batch rows on a plan (states, info)
         if not rows.numel():
-            sh["next_elapsed"].fill_(float("nan"))
-            return
+            return info
+        slot = ids[rows]  # their shadow slots (sh)
         el = elapsed[rows]
         fresh = torch.isnan(el)
         p = torch.where(fresh, torch.zeros_like(el), el / self.dt).round().long()
         # a continuing plan's shadow is valid when the plan is the one it simulated and the state
         # is the one it predicted for this plan step
-        same = (sh["live"][rows] & ~fresh & (el == sh["next_elapsed"][rows])
-                & (p <= sh["head"][rows]))
+        same = (sh["live"][slot] & ~fresh & (el == sh["next_elapsed"][slot])
+                & (p <= sh["head"][slot]))
         if same.any():
-            r = rows[same]
-            pred = sh["traj"][r, p[same]]
-            same[same.clone()] = ((pred - states[r]).abs() <= SHADOW_ATOL).all(dim=-1)
+            pred = sh["traj"][slot[same], p[same]]
+            same[same.clone()] = ((pred - states[rows[same]]).abs() <= SHADOW_ATOL).all(dim=-1)
         # a plan that ran its horizon: its shadow restarts with it (shift by K)
         at_end = same & (p >= k_plan)
         if at_end.any():
-            r = rows[at_end]
+            r = slot[at_end]
             sh["traj"][r, :-k_plan] = sh["traj"][r, k_plan:].clone()
             sh["traj"][r, -k_plan:] = float("nan")
             sh["head"][r] -= k_plan
@@ -186,43 +178,43 @@ class PlanShadows:
         counts["started"] += int(fresh.sum())
         counts["lost"] += int((new & ~fresh).sum())
         counts["matched"] += int(same.sum())
+        ended = info.expired[rows] | info.restarted[rows]
         if new.any():
-            r = rows[new]
+            r = slot[new]
             # at the plan's own step: 0 where it starts or restarts now (an expired plan runs
             # u*(x, grad V(x, T)), plan step 0's control), else the step it has reached
-            begin = fresh | info.expired[rows] | info.restarted[rows]
-            p[new] = torch.where(begin, torch.zeros_like(p), p)[new]
+            p[new] = torch.where(fresh | ended, torch.zeros_like(p), p)[new]
             sh["traj"][r] = float("nan")
-            sh["traj"][r, p[new]] = states[r]
+            sh["traj"][r, p[new]] = states[rows[new]]
             sh["head"][r] = p[new]
-            sh["failed"][r] = self.system.target(states[r]) <= 0
+            sh["failed"][r] = self.system.target(states[rows[new]]) <= 0
             sh["live"][r] = True
         # expired rows without a valid shadow: the synchronous check decides now (its rule)
-        sync = new & (info.expired[rows] | info.restarted[rows])
+        sync = new & ended
         if sync.any():
-            r = rows[sync]
+            r = slot[sync]
             self._advance_shadows(sh, r, torch.full_like(r, h_max))
         pace = int(self.plan_pace)
         burst = max(pace, math.ceil(SHADOW_BURST * k_plan))
-        target = torch.minimum(sh["head"][rows] + torch.where(new, burst, pace), p + h_max)
-        self._advance_shadows(sh, rows, target)
+        target = torch.minimum(sh["head"][slot] + torch.where(new, burst, pace), p + h_max)
+        self._advance_shadows(sh, slot, target)
         # a plan at its restart: restarts where the shadow covers the next horizon
-        ended = (info.expired[rows] | info.restarted[rows])
-        covered = ~sh["failed"][rows] & (sh["head"][rows] >= p + k_plan)
+        covered = ~sh["failed"][slot] & (sh["head"][slot] >= p + k_plan)
         revive = rows[ended & covered & info.expired[rows]]
         info.expired[revive] = False
         info.restarted[revive] = True
         info.plan_elapsed[revive] = self.dt
         # shadows that fail ahead (and expired plans whose next horizon is not covered): rescue
-        bad = rows[sh["failed"][rows] | (info.expired[rows] & ~covered)]
-        if bad.numel():
+        bad = sh["failed"][slot] | (info.expired[rows] & ~covered)
+        if bad.any():
             counts["rescue_calls"] += 1
-            self._rescue_rows(states, bad, info)
-            saved = bad[info.rescued[bad]]
-            sh["live"][saved] = False
-            sh["failed"][saved] = False
-        nxt = torch.full_like(sh["next_elapsed"], float("nan"))
-        keep = torch.nonzero(sh["live"] & torch.isfinite(info.plan_elapsed)).flatten()
-        nxt[keep] = info.plan_elapsed[keep]
-        sh["next_elapsed"] = nxt
-        sh["live"] &= torch.isfinite(nxt)
+            self._rescue_rows(states, rows[bad], info)
+            saved = bad & info.rescued[rows]
+            sh["live"][slot[saved]] = False
+            sh["failed"][slot[saved]] = False
+        # the plan_elapsed the next call must pass back for the shadow to stay valid
+        nxt = info.plan_elapsed[rows]
+        sh["next_elapsed"][slot] = torch.where(sh["live"][slot], nxt, torch.full_like(nxt,
+                                                                                     float("nan")))
+        sh["live"][slot] &= torch.isfinite(nxt)
+        return info

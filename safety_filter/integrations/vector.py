@@ -199,13 +199,24 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
 def vector_pursuit_policy(vector_env: gym.vector.VectorEnv, gain: float = 3.0):
     """The demo's greedy agent (:func:`safety_filter.evaluation.demo.pursuit_policy`) on a batch:
     ``obs [N, n] -> actions [N, m]`` (float32), ``a = clip(gain * wrap(atan2(gy - y, gx - x) -
-    theta), -1, 1)`` for each Dubins car, computed in float64."""
+    theta), -1, 1)`` for each Dubins car, computed in float64. On Air3D the evader steers at its
+    waypoint (``obs[:, 3:5]``, in the evader's frame) and ignores the pursuer. ``ValueError``
+    where the env has no such agent (another system, or a task without one goal per car)."""
     base = vector_env.unwrapped
+    if base.system.name == "air3d":
+        def evade(obs: np.ndarray) -> np.ndarray:
+            o = np.asarray(obs, dtype=np.float64)
+            return np.clip(gain * np.arctan2(o[:, 4], o[:, 3]), -1.0, 1.0)[:, None].astype(
+                np.float32)
+
+        return evade
     goals = [(gx, gy) for gx, gy, _ in base.task.goals()]
     cars = {"dubins3d": [(0, 1, 2)],
             "multi-vehicle-collision": [(0, 1, 6), (2, 3, 7), (4, 5, 8)]}.get(base.system.name)
     if cars is None:
         raise ValueError(f"no pursuit agent for {base.system.name!r}")
+    if len(goals) != len(cars):
+        raise ValueError("the task must give one goal per car")
 
     def act(obs: np.ndarray) -> np.ndarray:
         o = np.asarray(obs, dtype=np.float64)
