@@ -52,11 +52,9 @@ from _output import add_out_argument, merge_row, say_updating  # noqa: E402
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from safety_filter import VectorSafetyFilterWrapper, clopper_pearson_upper  # noqa: E402
+from safety_filter.evaluation.promise import PROMISE_AGENTS, episode_agent  # noqa: E402
 from safety_filter.integrations.starts import sample_certified_starts  # noqa: E402
-from safety_filter.integrations.vector import (  # noqa: E402
-    run_first_episodes,
-    vector_pursuit_policy,
-)
+from safety_filter.integrations.vector import run_first_episodes  # noqa: E402
 from safety_filter.trust.shipped import load_verified  # noqa: E402
 
 #: shipped model -> env id
@@ -68,21 +66,7 @@ MODELS = {
     "dubins3d-reach": "hj_envs/Dubins3DReach-v0",
     "rocket-landing": "hj_envs/RocketLanding-v0",
 }
-AGENTS = ("zero", "random", "greedy")
-
-
-def agent(kind: str, env: gym.vector.VectorEnv, seed: int = 0):
-    """``obs [N, n] -> actions [N, m]`` float32 for ``kind``, or None where the env has none."""
-    m = env.single_action_space.shape[0]
-    if kind == "zero":
-        return lambda obs: np.zeros((obs.shape[0], m), np.float32)
-    if kind == "random":
-        rng = np.random.default_rng(seed)
-        return lambda obs: rng.uniform(-1, 1, (obs.shape[0], m)).astype(np.float32)
-    try:
-        return vector_pursuit_policy(env)
-    except ValueError:
-        return None
+AGENTS = PROMISE_AGENTS
 
 
 def episodes_row(name: str, env_id: str, starts: np.ndarray, kind: str, vf, cert,
@@ -90,7 +74,7 @@ def episodes_row(name: str, env_id: str, starts: np.ndarray, kind: str, vf, cert
     env = VectorSafetyFilterWrapper(
         gym.make_vec(env_id, num_envs=len(starts), vectorization_mode="vector_entry_point"),
         vf, cert, plan_check=plan_check)
-    policy = agent(kind, env)
+    policy = episode_agent(kind, env)
     if policy is None:
         return None
     t0 = time.perf_counter()

@@ -1,17 +1,23 @@
-"""Band certificates of the shipped models (safety_filter.verification.band), and the 9-D filter's episodes.
+"""Band certificates and episode-long records of the shipped models, and the 9-D filter's episodes.
 
 For each shipped verified model: the band width ``w = margin + the largest one-step value change``
 (the env's own step, ``safety_filter.verification.band.band_width``), the band certificate at the shipped
 certificate's ``(epsilon, beta)`` and rollout settings (``certify_band``), written as the sealed
 band file ``safety_filter/certificates/<name>.band.json`` beside the (signed, unchanged)
 certificate, signed with the project's private key (``--key``, default ``.keys/hjr-project.pem``:
-shipped band files must carry a trusted signature, :mod:`safety_filter.trust.policy`). With
+shipped band files must carry a trusted signature, :mod:`safety_filter.trust.policy`). Each band
+file also carries the default filter's episode-long record (``episode``,
+:func:`safety_filter.evaluation.promise.episode_promise`: what backs the statement over a whole
+episode, and the zero, random and greedy agents' first episodes from ``--promise-episodes``
+certified starts, seed 0), which ``hjr audit NAME`` replays; ``--promise-only`` keeps each band
+certificate as it is and (re)writes only that record (``--no-promise``: none). With
 ``--episodes``: the filtered greedy agent of ``hjr demo --model multi-vehicle-collision`` behind
 the band-aware filter, certified per episode (``certify_episodes``, epsilon 0.01, beta 1e-6:
 1,375 episodes, seeds from 1,000,000 as the demo uses). Results JSON in
 benchmarks/results/band_certificates.json.
 
-    python scripts/band_certificates.py                      # all four, then
+    python scripts/band_certificates.py                      # every shipped model, then
+    python scripts/band_certificates.py --promise-only       # only the episode-long records
     python scripts/band_certificates.py --models multi-vehicle-collision --episodes --no-write
 """
 
@@ -24,13 +30,14 @@ from pathlib import Path
 
 import torch
 
-SHIPPED = ("dubins3d-avoid", "dubins3d-reach", "multi-vehicle-collision", "rocket-landing")
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "band_certificates.json"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--models", nargs="+", default=list(SHIPPED))
+    from safety_filter.trust.registry import verified_names
+
+    p.add_argument("--models", nargs="+", default=verified_names())
     p.add_argument("--margin", type=float, default=None,
                    help="the filter's margin (default: the derived margin every filter entry point "
                         "takes by default, SafetyFilter.default_margin, per model)")
@@ -40,12 +47,18 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", action="store_true",
                    help="also certify the 9-D filtered demo agent's episodes (band-aware filter)")
     p.add_argument("--json", default=str(RESULTS))
+    p.add_argument("--promise-episodes", type=int, default=4096,
+                   help="certified starts per agent of the episode-long record (default 4096)")
+    p.add_argument("--promise-only", action="store_true",
+                   help="keep the band certificates; (re)write only the episode-long records")
+    p.add_argument("--no-promise", action="store_true", help="write no episode-long record")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     import gymnasium as gym
 
     import hj_envs  # noqa: F401  (registers the envs)
     from hj_envs.envs import ENV_PRESETS
+    from safety_filter.evaluation.promise import episode_promise
     from safety_filter.trust.shipped import certificate_path, load_verified
     from safety_filter.trust.signing import load_private_key
     from safety_filter.verification.band import band_path, band_width, certify_band, load_band, write_band
@@ -56,17 +69,30 @@ def main(argv=None) -> int:
     for name in args.models:
         t0 = time.perf_counter()
         vf, cert = load_verified(name)
-        env = gym.make(ENV_PRESETS[name][2])
-        margin = args.margin
-        if margin is None:  # the default filter's margin (at its level: the shipped band's)
-            from safety_filter import SafetyFilter
+        env_id = ENV_PRESETS[name][2]
+        env = gym.make(env_id)
+        bpath = band_path(certificate_path(name))
+        if args.promise_only:
+            if not bpath.is_file():
+                raise SystemExit(f"{name}: no band file to add the episode-long record to")
+            band = load_band(bpath, cert, vf)["band"]
+        else:
+            margin = args.margin
+            if margin is None:  # the default filter's margin (at its level: the shipped band's)
+                from safety_filter import SafetyFilter
 
-            margin = SafetyFilter.for_env(env, vf, cert).margin
-        wd = band_width(vf, env, float(cert["delta"]), margin)
-        band = certify_band(vf, cert, wd["width"], margin=wd["margin"],
-                            step_change=wd["step_change"])
-        if not args.no_write:
-            write_band(band_path(certificate_path(name)), cert, band, private_key=key)
+                margin = SafetyFilter.for_env(env, vf, cert).margin
+            wd = band_width(vf, env, float(cert["delta"]), margin)
+            band = certify_band(vf, cert, wd["width"], margin=wd["margin"],
+                                step_change=wd["step_change"])
+            if not args.no_write:  # the band first: the default filter's level reads it
+                write_band(bpath, cert, band, private_key=key)
+        episode = None
+        if not args.no_promise:
+            episode = episode_promise(vf, cert, env_id, args.promise_episodes, 0, progress=True)
+            print(f"{name}: {episode['statement']}", flush=True)
+            if not args.no_write:
+                write_band(bpath, cert, band, private_key=key, episode=episode)
         rec = {k: band[k] for k in ("width", "margin", "step_change", "delta", "epsilon", "beta",
                                     "samples", "failures_at_delta", "bound_at_delta",
                                     "band_fraction_at_delta", "filter_delta", "raised", "status",
@@ -74,10 +100,13 @@ def main(argv=None) -> int:
         rec["whole_set_epsilon"] = cert["epsilon"]
         rec["whole_set_validation"] = (cert.get("extra") or {}).get("validation")
         rec["tests"] = [(h["level"], h["failures"], h["samples"]) for h in band["history"]]
+        if episode is not None:
+            rec["episode"] = {k: episode[k] for k in ("backing", "horizons", "filter", "evidence",
+                                                      "statement")}
         rec["seconds"] = time.perf_counter() - t0
         out["models"][name] = rec
-        print(f"{name}: w = {wd['width']:.4g} (margin {wd['margin']:g} + step "
-              f"{wd['step_change']:.4g}); band at delta-hat {rec['failures_at_delta']} failures in "
+        print(f"{name}: w = {band['width']:.4g} (margin {band['margin']:g} + step "
+              f"{band['step_change']:.4g}); band at delta-hat {rec['failures_at_delta']} failures in "
               f"{rec['samples']}, bound {rec['bound_at_delta']}; filter level "
               f"{rec['filter_delta']:.6g} ({rec['status']}{', raised' if rec['raised'] else ''}); "
               f"{rec['state_steps']:,d} state-steps, {rec['seconds']:.0f} s", flush=True)

@@ -16,6 +16,13 @@ last bits differently; no BLAS promises the same bits there.
 --exact also demands delta-hat and every level bit for bit: what the same kernels reproduce (the
 issuing machine, or the same CPU family, MKL version and code path).
 
+Then the band file (a shipped model's ``<name>.band.json``, or ``--band FILE``): its integrity,
+signature and binding to the certificate and the model; and, where it records the filter's
+episode-long statement (``episode``), that the default filter is still built as recorded (level,
+margin, plan checks, pace: what backs the statement) and, unless --no-rerun, that the recorded
+episodes re-run to the same counts (failures, rescues, unsafe plans, restarts, interventions),
+exactly.
+
 Exit 0 when everything agrees, 1 when the re-run differs, 2 when the certificate is refused.
 """
 
@@ -50,13 +57,53 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     print(f"{cert_path}: integrity intact"
           + (", signature valid" if key else " (signature not checked: no --public-key)")
           + f", bound to {model}")
-    if args.no_rerun:
-        return 0
-    report = audit(cert, vf, progress=args.progress, exact=args.exact)
-    print(report.summary())
-    if not report.matches:
-        print(f"hjr audit: {cert_path} is not reproduced", file=sys.stderr)
-    return 0 if report.matches else 1
+    ok = True
+    if not args.no_rerun:
+        report = audit(cert, vf, progress=args.progress, exact=args.exact)
+        print(report.summary())
+        if not report.matches:
+            print(f"hjr audit: {cert_path} is not reproduced", file=sys.stderr)
+        ok = report.matches
+    return 0 if _audit_band(args, cert, cert_path, vf, key) and ok else 1
+
+
+def _audit_band(args: argparse.Namespace, cert: dict, cert_path: str, vf, key) -> bool:
+    """Check the band file beside the certificate (or ``--band``) and replay its episode-long
+    record; True when it agrees (or there is none)."""
+    from safety_filter.evaluation.promise import audit_episode_promise
+    from safety_filter.verification.band import band_path, load_band
+
+    path = Path(args.band) if args.band else band_path(cert_path)
+    if not path.is_file():
+        if args.band:
+            raise CLIError(f"no such band file: {args.band}")
+        print(f"{path}: no band file")
+        return True
+    try:
+        record = load_band(path, cert, vf, public_key=key if key else None)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    print(f"{path}: integrity intact, signature {'valid' if key else 'not checked'}, bound to "
+          f"the certificate (filter level {record['band']['filter_delta']:.6g})")
+    episode = record.get("episode")
+    if episode is None:
+        print(f"{path}: no episode-long record")
+        return True
+    print(f"episode-long statement ({episode['backing']}): "
+          + ("checking the default filter's settings" if args.no_rerun
+             else f"re-running {episode['evidence']['episodes']} episodes per agent"), flush=True)
+    diffs = audit_episode_promise(episode, vf, cert, rerun=not args.no_rerun, exact=args.exact)
+    if diffs:
+        for d in diffs:
+            print(f"  {d}")
+        print(f"hjr audit: {path}: the episode-long record is not reproduced", file=sys.stderr)
+        return False
+    rows = episode["evidence"]["agents"]
+    print("episode-long record reproduced: " + "; ".join(
+        f"{k} {r['failures']}/{r['episodes']} failures, {r['rescues']} rescues"
+        for k, r in rows.items()) if not args.no_rerun else
+        "episode-long record: the default filter is built as recorded")
+    return True
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,7 +118,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="require a signature by this Ed25519 public key ('project': the "
                         "shipped project key)")
     p.add_argument("--no-rerun", action="store_true",
-                   help="only check integrity, signature and binding")
+                   help="only check integrity, signature and binding (and the band file's "
+                        "recorded filter settings)")
+    p.add_argument("--band", default=None, metavar="BAND.json",
+                   help="the band file to check (default: <certificate>.band.json beside it)")
     p.add_argument("--exact", action="store_true",
                    help="require bit-identical levels too (the same kernels: the issuing "
                         "machine's CPU family and MKL code path); default: counts exactly, levels "

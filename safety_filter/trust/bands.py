@@ -8,6 +8,9 @@ certificate: a record with
 * ``certificate_digest`` and ``delta``: the certificate's integrity digest and level;
 * ``value_function`` and ``system``: the certificate's binding (weights fingerprint, system spec);
 * ``band``: the band certificate itself (``filter_delta``, ``width``, ``statement``, ...);
+* ``episode`` (optional): the default filter's episode-long statement, what backs it and its
+  evidence (:func:`safety_filter.evaluation.promise.episode_promise`), replayed by
+  ``hjr audit NAME``;
 * ``integrity`` and ``signature``: sealed and signed exactly as certificates are
   (:func:`safety_filter.trust.certificate.seal`, :mod:`safety_filter.trust.signing`), and read under
   the same trust policy (:mod:`safety_filter.trust.policy`): a band file that claims a shipped
@@ -30,14 +33,23 @@ __all__ = ["BAND_SCHEMA", "BAND_SCHEMA_VERSION", "band_record", "check_band_reco
 
 BAND_SCHEMA = "hjr-band-certificate"
 BAND_SCHEMA_VERSION = 1
+#: the fields an ``episode`` record must have
+EPISODE_FIELDS = ("env_id", "episode_steps", "backing", "filter", "evidence", "statement")
 
 
-def band_record(certificate: Mapping, band: Mapping) -> dict:
-    """The (unsealed) band record bound to ``certificate`` (a sealed certificate dict)."""
-    return {"schema": BAND_SCHEMA, "schema_version": BAND_SCHEMA_VERSION,
-            "certificate_digest": certificate["integrity"]["digest"],
-            "value_function": certificate["value_function"], "system": certificate["system"],
-            "delta": certificate["delta"], "band": dict(band)}
+def band_record(certificate: Mapping, band: Mapping, episode: Mapping | None = None) -> dict:
+    """The (unsealed) band record bound to ``certificate`` (a sealed certificate dict), with the
+    episode-long record ``episode`` when given."""
+    rec = {"schema": BAND_SCHEMA, "schema_version": BAND_SCHEMA_VERSION,
+           "certificate_digest": certificate["integrity"]["digest"],
+           "value_function": certificate["value_function"], "system": certificate["system"],
+           "delta": certificate["delta"], "band": dict(band)}
+    if episode is not None:
+        missing = [k for k in EPISODE_FIELDS if k not in episode]
+        if missing:
+            raise ValueError(f"episode record lacks {missing}")
+        rec["episode"] = dict(episode)
+    return rec
 
 
 def check_band_record(raw: Any, where: str = "band file", certificate: Mapping | None = None,
@@ -62,7 +74,12 @@ def check_band_record(raw: Any, where: str = "band file", certificate: Mapping |
                              f"is {certificate['delta']}")
     if vf is not None:
         check_binding(dict(raw), vf)
-    return decode(dict(raw))
+    out = decode(dict(raw))
+    episode = out.get("episode")
+    if episode is not None and (not isinstance(episode, Mapping)
+                                or any(k not in episode for k in EPISODE_FIELDS)):
+        raise ValueError(f"{where}: malformed episode record (needs {EPISODE_FIELDS})")
+    return out
 
 
 def read_band(path: str | os.PathLike, certificate: Mapping | None = None, vf=None,

@@ -289,15 +289,16 @@ def shipped_band_for(certificate: Mapping, trust: Any = "default") -> dict | Non
 
 
 def write_band(path: str | os.PathLike, certificate: Mapping, band: Mapping,
-               private_key: Any = None) -> dict:
+               private_key: Any = None, episode: Mapping | None = None) -> dict:
     """Write a sealed band file bound to ``certificate`` (a checked certificate dict): its
     ``value_function``, ``system``, ``delta`` and integrity digest
-    (:func:`safety_filter.trust.bands.band_record`), signed with ``private_key`` (PEM path, PEM
-    text or key object) when given. Returns the record."""
+    (:func:`safety_filter.trust.bands.band_record`), with the episode-long record ``episode``
+    (:func:`safety_filter.evaluation.promise.episode_promise`) when given, signed with
+    ``private_key`` (PEM path, PEM text or key object) when given. Returns the record."""
     from safety_filter.trust.bands import band_record  # noqa: PLC0415
     from safety_filter.trust.certificate import seal, write_json_atomic  # noqa: PLC0415
 
-    sealed = seal(band_record(certificate, band), private_key)
+    sealed = seal(band_record(certificate, band, episode), private_key)
     write_json_atomic(path, sealed)
     return sealed
 
