@@ -166,6 +166,30 @@ def test_reset_inside_the_failure_set_costs_one_and_ends_at_once():
     assert term and info["cost"] == 1.0
 
 
+def test_reach_start_inside_the_target_succeeds_on_the_first_step():
+    """The certificate counts J = min over k >= 0 of l(x_k): a reach start in the goal has reached
+    it. The car below starts inside the goal disk (R = 0.25), pointing out of it; one step of
+    0.02 s moves it 0.012 out, so only the start can make the episode a success; a start just
+    outside the disk does not succeed."""
+    inside, outside = [0.2, 0.0, 0.0], [0.3, 0.0, 0.0]
+    env = gym.make("hj_envs/Dubins3DReach-v0")
+    _, info = env.reset(options={"state": inside})
+    assert info["success"] is True and info["cost"] == 0.0
+    _, _, term, _, info = env.step(np.zeros(1, dtype=np.float32))
+    assert term and info["success"] and info["cost"] == 0.0
+    _, info = env.reset(options={"state": outside})
+    assert "success" not in info
+    _, _, term, _, info = env.step(np.zeros(1, dtype=np.float32))
+    assert not term and not info["success"]
+    venv = gym.make_vec("hj_envs/Dubins3DReach-v0", num_envs=2,
+                        vectorization_mode="vector_entry_point")
+    venv.reset(seed=0, options={"state": np.array([inside, outside])})
+    _, _, term, _, info = venv.step(np.zeros((2, 1), dtype=np.float32))
+    assert term.tolist() == [True, False] and info["success"].tolist() == [True, False]
+    _, _, term, _, info = venv.step(np.zeros((2, 1), dtype=np.float32))  # row 0 autoresets
+    assert not info["success"].any()
+
+
 def test_unknown_preset_and_bad_vector_args():
     with pytest.raises(ValueError, match="unknown env preset"):
         hj_envs.ReachabilityEnv("dubins9d")

@@ -83,7 +83,9 @@ class ReachabilityEnv(gym.Env):
     Drawn by the task from ``self.np_random``; ``reset(options={"state": x})`` sets it instead. A
     state given that way may lie in the failure set (to evaluate from anywhere): the reset's
     ``info`` then has ``cost = 1.0`` and ``failure = True``, and the episode ends on its first step
-    (with ``terminate_on_failure``).
+    (with ``terminate_on_failure``). A reach episode whose start lies in the target has reached
+    it at ``t = 0`` (as the certificate counts it: ``J = min_{k >= 0} l(x_k)``): the reset's
+    ``info`` has ``success = True`` and the first step ends the episode with success.
 
     ## Episode end
     Terminated on success, on leaving the domain, on failure (if ``terminate_on_failure``), and for
@@ -145,6 +147,7 @@ class ReachabilityEnv(gym.Env):
         self._is_box = type(system.control_set).__name__ == "Box"
         self._s: list[float] = []
         self._e: list[float] = []  # task-side states (Task.extra_names)
+        self._start_success = False  # a reach start inside the target (reset)
         self._extra = bool(task.extra_names)
         self._steps = 0
         self._progress = 0.0
@@ -206,7 +209,14 @@ class ReachabilityEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         failure = bool(self.task.failure(self._s, FloatOps))
-        return self._obs(), self._info(cost=1.0 if failure else 0.0, failure=failure)
+        # a reach episode that starts in the target has reached it at t = 0 (the certificate's
+        # J = min over k >= 0 of l(x_k)): it succeeds on its first step
+        self._start_success = (self.system.mode == "reach"
+                               and bool(self.task.success(self._s + self._e, FloatOps)))
+        info = self._info(cost=1.0 if failure else 0.0, failure=failure)
+        if self._start_success:
+            info["success"] = True
+        return self._obs(), info
 
     def control_of(self, action: np.ndarray) -> list[float]:
         """The physical control for an action in ``[-1, 1]^m`` (clipped; then projected onto the
@@ -247,7 +257,7 @@ class ReachabilityEnv(gym.Env):
         progress = float(task.progress(s, FloatOps))
         reward = progress - self._progress
         self._progress = progress
-        success = bool(task.success(s, FloatOps))
+        success = bool(task.success(s, FloatOps)) or (self._steps == 1 and self._start_success)
         out = task.ends_on_domain_exit and not task.in_domain(s)
         failure = bool(task.failure(s, FloatOps))
         missed = (task.deadline_steps is not None and self._steps >= task.deadline_steps

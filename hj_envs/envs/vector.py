@@ -94,6 +94,8 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         self._progress = torch.zeros(n, dtype=torch.float64, device=self.device)
         self._steps = np.zeros(n, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
+        #: reach rows whose start already lies in the target (they succeed on their first step)
+        self._start_success = np.zeros(n, dtype=bool)
         self.disturbance = make_disturbance(system, disturbance, period=disturbance_period,
                                             value_function=disturbance_value_function)
         self._d_rngs = [np.random.default_rng() for _ in range(n)]
@@ -121,6 +123,9 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
             self._e[idx] = torch.as_tensor(e, dtype=torch.float64, device=self.device)
             cols = cols + self._cols(self._e[idx])
         self._progress[idx] = _col(self.task.progress(cols, TorchOps), x[:, 0])
+        if self.system.mode == "reach":
+            self._start_success[rows] = _col(self.task.success(cols, TorchOps),
+                                             x[:, 0]).bool().cpu().numpy()
         self._steps[rows] = 0
         self._autoreset[rows] = False
         if self.disturbance is not None:
@@ -210,6 +215,9 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
         failure = _col(task.failure(s, ops), zero).bool()
         self._steps += 1
         steps = torch.as_tensor(self._steps, device=self.device)
+        first = self._start_success & (self._steps == 1)
+        if first.any():  # a reach episode that starts in the target has reached it at t = 0
+            success = success | torch.as_tensor(first, device=self.device)
         if task.deadline_steps is not None:
             missed = (steps >= task.deadline_steps) & ~success
             failure = failure | missed
