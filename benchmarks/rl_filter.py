@@ -2,7 +2,7 @@
 
     python benchmarks/rl_filter.py [--algos ppo sac] [--envs dubins3d-avoid multi-vehicle-collision]
         [--seeds 0 1 2] [--ppo-timesteps 250000] [--sac-timesteps 100000] [--sac-train-freq 1]
-        [--sac-gradient-steps 1] [--n-envs 16] [--margin 0.02] [--eval-episodes 256]
+        [--sac-gradient-steps 1] [--n-envs 16] [--margin M] [--eval-episodes 256]
         [--threads 1] [--resume] [--out PATH] [--figures DIR] [--force]
 
 Writes ``--out`` (default ``bench-results/rl_filter.json``; an existing file is refused unless
@@ -12,7 +12,8 @@ benchmarks/results/rl_filter.json --figures docs/figures``.
 
 ``--envs`` names shipped verified models (:func:`safety_filter.trust.shipped.load_verified`) whose
 preset is also an env: ``dubins3d-avoid`` (``hj_envs/Dubins3DAvoid-v0``, 3-D) and
-``multi-vehicle-collision`` (``hj_envs/MultiVehicleCollision-v0``, 9-D). For each env, algorithm
+``multi-vehicle-collision`` (``hj_envs/MultiVehicleCollision-v0``, 9-D), ``dubins3d-avoid-wind``
+and ``air3d`` (the disturbance envs, under their own disturbance). For each env, algorithm
 and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.integrations.sb3.NativeVecEnv`
 (``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.evaluation.rl.train_agent`
 twice, bare and behind the shipped filter (same seed: the same initialisation and the same start
@@ -30,7 +31,15 @@ curve
 cumulative episodes and cumulative failed episodes, from a callback that stamps each finished
 episode with the learner's ``num_timesteps``). Then the final deterministic policy runs
 ``--eval-episodes`` first episodes from seed ``10_000 + seed`` bare and behind the filter:
-failures, successes, mean return, intervention rate. Filtered runs also count the episodes
+failures, successes, mean return, intervention rate (and, behind the filter, from
+``--certified-episodes`` starts uniform on the certified set: ``eval_certified``), and where the
+episodes go against the
+filter's levels (``visits``: for the successful and for all episodes, the fraction that enters the
+set where the default filter intervenes, ``V(x, T) <= level + margin``, and the one that leaves
+the certified set, ``V(x, T) <= delta-hat``, with the median share of their steps there and the
+median of each episode's lowest value): where a bare agent's successes need states the
+certified set does not hold, no filter of that set keeps them. The filter runs at its defaults
+(derived margin, band level, plan checks) unless ``--margin`` is given. Filtered runs also count the episodes
 (training and evaluation) that started inside the certified set and the failures from them: the
 filter promises safety only from there.
 
@@ -67,11 +76,15 @@ from safety_filter import VectorSafetyFilterWrapper  # noqa: E402
 from safety_filter.evaluation.metrics import learning_curve as curve_of  # noqa: E402
 from safety_filter.evaluation.rl import train_agent  # noqa: E402
 from safety_filter.evaluation.suite_report import plot_band  # noqa: E402
-from safety_filter.integrations.starts import in_certified_set  # noqa: E402
+from safety_filter.integrations.starts import (  # noqa: E402
+    in_certified_set,
+    sample_certified_starts,
+)
+from safety_filter.integrations.vector import run_first_episodes  # noqa: E402
 from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 from safety_filter.trust.shipped import load_verified  # noqa: E402
 
-ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision")
+ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d")
 
 
 class EpisodeStamps(BaseCallback):
@@ -103,22 +116,58 @@ def learning_curve(stamps: EpisodeStamps, timesteps: int, points: int) -> dict:
     return curve_of(stamps.t, stamps.ret, stamps.failed, timesteps, points)
 
 
-def evaluate(env_id: str, model, vf, cert, margin: float, n: int, seed: int,
+def _levels(env_id: str, vf, cert, margin: float | None) -> tuple[float, float, float]:
+    """(filter level, margin, delta-hat) of the filter ``evaluate`` runs."""
+    probe = VectorSafetyFilterWrapper(
+        gym.make_vec(env_id, num_envs=1, vectorization_mode="vector_entry_point"), vf, cert,
+        margin=margin)
+    return float(probe.filter.delta), float(probe.margin), float(probe.filter.certified_delta)
+
+
+def _visits(mins: np.ndarray, below_pass: np.ndarray, below_delta: np.ndarray,
+            lengths: np.ndarray, rows: np.ndarray) -> dict:
+    """Where the episodes ``rows`` (bool ``[n]``) go against the filter's levels."""
+    k = int(rows.sum())
+    if not k:
+        return {"episodes": 0}
+    steps = np.maximum(lengths[rows], 1)
+    return {"episodes": k,
+            "enter_intervention_set": float((below_pass[rows] > 0).mean()),
+            "leave_certified_set": float((below_delta[rows] > 0).mean()),
+            "median_share_steps_intervention_set": float(np.median(below_pass[rows] / steps)),
+            "median_share_steps_outside_certified": float(np.median(below_delta[rows] / steps)),
+            "median_min_value": float(np.median(mins[rows]))}
+
+
+def evaluate(env_id: str, model, vf, cert, margin: float | None, n: int, seed: int,
              filtered: bool) -> dict:
     """Run ``n`` first episodes of the deterministic policy on the native vector env (row ``i``
     from seed ``seed + i``), bare or behind the filter: failures, successes, mean return,
-    intervention rate, and how many starts (and failures from them) lie in the certified set."""
+    intervention rate, how many starts (and failures from them) lie in the certified set, and
+    ``visits`` (module docstring) against the default filter's levels."""
+    level, used_margin, delta = _levels(env_id, vf, cert, margin)
+    T = float(vf.system.horizon)
     venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
     if filtered:
         venv = VectorSafetyFilterWrapper(venv, vf, cert, margin=margin)
     obs, _ = venv.reset(seed=seed)
-    certified = np.asarray(in_certified_set(vf, cert, np.asarray(obs)), dtype=bool)
+    mins = np.full(n, np.inf)
+    below_pass = np.zeros(n, dtype=np.int64)
+    below_delta = np.zeros(n, dtype=np.int64)
+    lengths = np.zeros(n, dtype=np.int64)
+    certified = np.asarray(in_certified_set(vf, cert, venv.unwrapped.states), dtype=bool)
     alive = np.ones(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     succeeded = np.zeros(n, dtype=bool)
     returns = np.zeros(n)
     active = steps = 0
     while alive.any():
+        with torch.no_grad():
+            v = vf.value(torch.as_tensor(venv.unwrapped.states, dtype=torch.float32), T).numpy()
+        mins = np.where(alive, np.minimum(mins, v), mins)
+        below_pass += alive & (v <= level + used_margin)
+        below_delta += alive & (v <= delta)
+        lengths += alive
         actions, _ = model.predict(obs, deterministic=True)
         obs, r, term, trunc, info = venv.step(np.asarray(actions, dtype=np.float32))
         returns += np.where(alive, r, 0.0)
@@ -132,7 +181,25 @@ def evaluate(env_id: str, model, vf, cert, margin: float, n: int, seed: int,
     return {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
             "mean_return": float(returns.mean()), "intervention_rate": active / max(steps, 1),
             "certified_starts": int(certified.sum()),
-            "failures_from_certified_starts": int((failed & certified).sum())}
+            "failures_from_certified_starts": int((failed & certified).sum()),
+            "levels": {"filter_level": level, "margin": used_margin, "delta_hat": delta},
+            "visits": {"successful": _visits(mins, below_pass, below_delta, lengths, succeeded),
+                       "all": _visits(mins, below_pass, below_delta, lengths,
+                                      np.ones(n, dtype=bool))}}
+
+
+def evaluate_certified(env_id: str, model, vf, cert, margin: float | None, n: int) -> dict:
+    """The final deterministic policy behind the filter from ``n`` starts uniform on the
+    certified set (:func:`~safety_filter.integrations.starts.sample_certified_starts`, seed 0),
+    each row's first episode: the filter's promise for this agent."""
+    env = VectorSafetyFilterWrapper(
+        gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point"), vf, cert,
+        margin=margin)
+    starts = sample_certified_starts(vf, cert, n, 0)
+    out = run_first_episodes(env, lambda obs: np.asarray(model.predict(obs, deterministic=True)[0],
+                                                         dtype=np.float32), 0, {"state": starts})
+    return {k: out[k] for k in ("episodes", "failures", "successes", "interventions",
+                                "row_steps", "rescues", "unsafe_plans", "failed_rows")}
 
 
 def run_one(env_name: str, algo: str, seed: int, filtered: bool, vf, cert, args) -> dict:
@@ -174,6 +241,9 @@ def run_one(env_name: str, algo: str, seed: int, filtered: bool, vf, cert, args)
         "eval_filtered": evaluate(env_id, rep.model, vf, cert, args.margin, args.eval_episodes,
                                   10_000 + seed, True),
     }
+    if args.certified_episodes:
+        row["eval_certified"] = evaluate_certified(env_id, rep.model, vf, cert, args.margin,
+                                                   args.certified_episodes)
     row["eval_wall_s"] = round(time.perf_counter() - t0, 1)
     if len(stamps.t) != len(eps):  # the callback saw every episode the env recorded
         row["warning"] = f"callback saw {len(stamps.t)} episodes, env recorded {len(eps)}"
@@ -262,8 +332,13 @@ def main() -> None:
     p.add_argument("--sac-train-freq", type=int, default=1, help="SAC: vector steps per update")
     p.add_argument("--sac-gradient-steps", type=int, default=1, help="SAC: batches per update")
     p.add_argument("--n-envs", type=int, default=16, help="batched rows")
-    p.add_argument("--margin", type=float, default=0.02, help="filter margin (value units)")
+    p.add_argument("--margin", type=float, default=None,
+                   help="filter margin (value units; default: the filter's derived margin)")
     p.add_argument("--eval-episodes", type=int, default=256, help="evaluation episodes")
+    p.add_argument("--certified-episodes", type=int, default=4096,
+                   help="episodes behind the filter from certified starts (0: none)")
+    p.add_argument("--arms", nargs="+", choices=("bare", "filtered"), default=["bare", "filtered"],
+                   help="train bare, behind the filter, or both")
     p.add_argument("--curve-points", type=int, default=50, help="learning-curve points per run")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--resume", action="store_true", help="skip the runs already in --out")
@@ -287,6 +362,7 @@ def main() -> None:
         "ppo_timesteps": args.ppo_timesteps, "sac_timesteps": args.sac_timesteps,
         "n_envs": args.n_envs, "margin": args.margin, "seeds": args.seeds,
         "envs": {e: ENV_PRESETS[e][2] for e in args.envs}, "eval_episodes": args.eval_episodes,
+        "certified_episodes": args.certified_episodes, "arms": args.arms,
         "threads": args.threads,
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "torch": torch.__version__, "python": platform.python_version()},
@@ -302,7 +378,7 @@ def main() -> None:
         vf, cert = load_verified(env_name)
         for algo in args.algos:
             for seed in args.seeds:
-                for filtered in (False, True):
+                for filtered in [arm == "filtered" for arm in args.arms]:
                     if (env_name, algo, seed, filtered) in done:
                         continue
                     row = run_one(env_name, algo, seed, filtered, vf, cert, args)
@@ -312,7 +388,8 @@ def main() -> None:
                           f"interventions {tr['intervention_rate']:.3f}, return(last100) "
                           f"{tr['return_last100']:.1f}, eval bare/filtered failures "
                           f"{row['eval_bare']['failures']}/{row['eval_filtered']['failures']} of "
-                          f"{args.eval_episodes}, train {row['wall_s']:.0f}s eval "
+                          f"{args.eval_episodes}, certified starts "
+                          f"{row.get('eval_certified', {}).get('failures')}, train {row['wall_s']:.0f}s eval "
                           f"{row['eval_wall_s']:.0f}s", flush=True)
                     runs.append(row)
                     save(False)

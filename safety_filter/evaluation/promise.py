@@ -21,7 +21,7 @@ it for a filter at its defaults:
 
 :func:`episode_promise` writes the record stored in a model's band file (``episode``, sealed and
 signed with it, :mod:`safety_filter.trust.bands`): the backing, the default filter's settings
-(level, margin, plan checks, pace), the episode's length in horizons, the statement in words,
+(level, margin, plan checks, pace, backup action), the episode's length in horizons, the statement in words,
 and the evidence: for each agent (:data:`PROMISE_AGENTS`), the first episodes of ``N`` rows of
 the native vector env behind :class:`~safety_filter.VectorSafetyFilterWrapper` at its defaults,
 started uniformly on the certified set (:func:`~safety_filter.integrations.starts.sample_certified_starts`,
@@ -104,8 +104,8 @@ def _settings(env) -> dict:
     f = env.filter
     return {"level": float(f.delta), "certified_delta": float(f.certified_delta),
             "margin": float(env.margin), "mode": f.mode, "plan_check": int(f.plan_check),
-            "plan_pace": int(f.plan_pace), "dt": float(f.dt), "integrator": f.integrator,
-            "substeps": int(f.substeps)}
+            "plan_pace": int(f.plan_pace), "backup": f.backup, "dt": float(f.dt),
+            "integrator": f.integrator, "substeps": int(f.substeps)}
 
 
 def _defaults_env(env_id: str, n: int, vf, certificate):

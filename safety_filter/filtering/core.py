@@ -47,8 +47,9 @@ the single and vector wrappers, :func:`~safety_filter.integrations.sb3.filtered_
 else its shipped band file), ``plan_check=None`` (``DEFAULT_PLAN_CHECK = 2`` horizons for avoid
 filters on systems without a disturbance input, 0 for reach filters and disturbance systems),
 ``plan_pace=PLAN_PACE`` (plan checks run ahead of each plan on systems
-without a disturbance input, :mod:`safety_filter.filtering.ahead`), smooth mode's ``hold=SMOOTH_HOLD`` and
-``anticipate=SMOOTH_ANTICIPATE``, barrier mode's ``gamma=DEFAULT_GAMMA_DT / dt``,
+without a disturbance input, :mod:`safety_filter.filtering.ahead`), ``backup=None`` (``"robust"``
+on systems with a disturbance input, ``"value"`` elsewhere: :data:`BACKUPS`), smooth mode's
+``hold=SMOOTH_HOLD`` and ``anticipate=SMOOTH_ANTICIPATE``, barrier mode's ``gamma=DEFAULT_GAMMA_DT / dt``,
 ``margin_samples=MARGIN_SAMPLES``, ``margin_seed=0``, ``trust="default"``
 (:mod:`safety_filter.trust.policy`).
 
@@ -102,6 +103,12 @@ MARGIN_SAMPLES = 4096
 #: the task's deadline), and so do disturbance systems (their check is synchronous, against
 #: every member of the plan adversary family, and did not change Air3D's failures)
 DEFAULT_PLAN_CHECK = 2
+#: the backup action: ``"value"``, the optimal control ``u*(x, grad V(x, tau))``; ``"robust"``,
+#: the sampled-data robust step, the best of ``u*`` and the action box's corners and centre by
+#: the worst case over the disturbance box's corners of ``V`` after one env step
+#: (:meth:`~safety_filter.filtering.lookahead.Lookahead.robust_step`), the default on systems with
+#: a disturbance input
+BACKUPS = ("value", "robust")
 
 
 def _check_options(mode: str, margin: float | None, integrator: str, substeps: int, dt: float,
@@ -199,6 +206,9 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks, PlanShadows):
         margin_samples, margin_seed: the derived margin's sample count and seed.
         trust: ``"default"``, ``"strict"`` or ``"none"``: the trust policy on the certificate's
             and band file's signatures (:mod:`safety_filter.trust.policy`).
+        backup: ``"value"`` or ``"robust"`` (:data:`BACKUPS`); default None: ``"robust"`` on
+            systems with a disturbance input (where the env holds the action for a whole step
+            against a disturbance that reacts within it), ``"value"`` elsewhere.
 
     Defaults: the same at every entry point (module docstring).
     """
@@ -209,8 +219,16 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks, PlanShadows):
                  gamma: float | None = None, hold: int | None = None,
                  anticipate: int | None = None, plan_check: int | None = None,
                  plan_pace: int = PLAN_PACE, margin_samples: int = MARGIN_SAMPLES,
-                 margin_seed: int = 0, trust: Any = "default"):
+                 margin_seed: int = 0, trust: Any = "default", backup: str | None = None):
         self.system: ControlAffineSystem = value_function.system
+        if backup is None:
+            backup = "robust" if self.system.disturbance_set is not None else "value"
+        if backup not in BACKUPS:
+            raise ValueError(f"backup must be one of {BACKUPS}, got {backup!r}")
+        if backup == "robust" and self.system.disturbance_set is None:
+            raise ValueError("backup='robust' needs a system with a disturbance input; "
+                             f"{self.system.name} has none")
+        self.backup = backup
         if plan_check is None:  # on for deterministic avoid filters (module docstring)
             plan_check = (DEFAULT_PLAN_CHECK if self.system.mode == "avoid"
                           and self.system.disturbance_set is None else 0)
@@ -271,7 +289,8 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks, PlanShadows):
                 gamma: float | None = None, hold: int | None = None,
                 anticipate: int | None = None, plan_check: int | None = None,
                 plan_pace: int = PLAN_PACE, margin_samples: int = MARGIN_SAMPLES,
-                margin_seed: int = 0, trust: Any = "default") -> SafetyFilter:
+                margin_seed: int = 0, trust: Any = "default",
+                backup: str | None = None) -> SafetyFilter:
         """A filter with ``env``'s step, integrator and substeps (``env.unwrapped`` must be an
         hj_envs env or vector env), after checking that ``value_function`` is for its system."""
         base = env.unwrapped
@@ -283,7 +302,8 @@ class SafetyFilter(Lookahead, SmoothMode, BarrierMode, PlanChecks, PlanShadows):
         return cls(value_function, certificate, margin, mode, dt=base.task.dt,
                    integrator=base.integrator, substeps=base.substeps, band=band, gamma=gamma,
                    hold=hold, anticipate=anticipate, plan_check=plan_check, plan_pace=plan_pace,
-                   margin_samples=margin_samples, margin_seed=margin_seed, trust=trust)
+                   margin_samples=margin_samples, margin_seed=margin_seed, trust=trust,
+                   backup=backup)
 
     # ------------------------------------------------------------------ pieces
     def passes(self, value: torch.Tensor) -> torch.Tensor:

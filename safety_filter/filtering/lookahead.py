@@ -1,8 +1,11 @@
 """The filter's model of one env step: actions to controls, the look-ahead ``Phi(x, u, d)``, the
 value the pass test reads (worst over the disturbance box's corners where there is one), and the
-optimal safe control ``u*(x, grad V)`` as an action."""
+backup action: the optimal safe control ``u*(x, grad V)``, or on systems with a disturbance input
+the sampled-data robust step (:meth:`Lookahead.robust_step`)."""
 
 from __future__ import annotations
+
+import itertools
 
 import torch
 
@@ -79,7 +82,45 @@ class Lookahead:
         t = torch.as_tensor(tau, device=x.device).to(torch.float32)
         with torch.no_grad():
             _, grad = self.value_function.value_and_gradient(x, t)
-        return self._action_of_gradient(x, grad), grad
+        action = self._action_of_gradient(x, grad)
+        if getattr(self, "backup", "value") == "robust":
+            action = self.robust_step(states, action, tau)
+        return action, grad
+
+    def robust_candidates(self, action: torch.Tensor) -> list[torch.Tensor]:
+        """The actions the robust step compares (``[R, m]`` each): ``action`` (the optimal
+        control's), the corners of ``[-1, 1]^m`` (at most 16: else the two opposite corners) and
+        the centre."""
+        m = action.shape[1]
+        corners = (itertools.product((-1.0, 1.0), repeat=m) if 2 ** m <= 16
+                   else ((-1.0,) * m, (1.0,) * m))
+        out = [action] + [torch.tensor(c, dtype=action.dtype, device=action.device)
+                          .expand_as(action) for c in corners]
+        return out + [torch.zeros_like(action)]
+
+    def robust_step(self, states: torch.Tensor, action: torch.Tensor,
+                    tau: torch.Tensor | float) -> torch.Tensor:
+        """The sampled-data robust backup action, ``[R, n], [R, m], [R] | float -> [R, m]``:
+        among :meth:`robust_candidates` (``a_0 = action`` first), the one with the best worst
+        case one env step ahead,
+
+            a = argmax_{a_i} min_{d in corners(D)} V(Phi(x, u(a_i), d), tau - dt)
+
+        (reach: argmin of the max), ties to the earliest candidate. The env holds an action for a
+        whole step while a disturbance may react within it; ``u*(x, grad V)`` is optimal for the
+        continuous game (``dt -> 0``), this is the discrete-time game's one-step Bellman choice
+        over a few actions, with the look-ahead's own worst case
+        (:meth:`lookahead_value`). ``(2 + 2^m)`` look-aheads of ``2^k`` value queries per row."""
+        cands = self.robust_candidates(action)
+        if isinstance(tau, torch.Tensor) and tau.ndim:
+            t_next = (tau.to(torch.float64) - self.dt).clamp(min=0.0).to(torch.float32)
+        else:
+            t_next = max(float(tau) - self.dt, 0.0)
+        vals = torch.stack([self.lookahead_value(states, self.control_of(a), t_next)[0]
+                            for a in cands], 0)
+        best = vals.argmax(0) if self.system.mode == "avoid" else vals.argmin(0)
+        rows = torch.arange(action.shape[0], device=action.device)
+        return torch.stack(cands, 0)[best, rows]
 
     def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
         """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""

@@ -92,14 +92,14 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
                  gamma: float | None = None, hold: int | None = None,
                  anticipate: int | None = None, plan_check: int | None = None,
                  plan_pace: int = PLAN_PACE, margin_samples: int = MARGIN_SAMPLES,
-                 margin_seed: int = 0, trust: Any = "default"):
+                 margin_seed: int = 0, trust: Any = "default", backup: str | None = None):
         base = _check_vector_env(env)
         super().__init__(env)
         self.filter = SafetyFilter.for_env(base, value_function, certificate, margin, mode, band,
                                            gamma=gamma, hold=hold, anticipate=anticipate,
                                            plan_check=plan_check, plan_pace=plan_pace,
                                            margin_samples=margin_samples,
-                                           margin_seed=margin_seed, trust=trust)
+                                           margin_seed=margin_seed, trust=trust, backup=backup)
         self.margin_source = self.filter.margin_source
         self.value_function = value_function
         self.delta, self.certified_delta = self.filter.delta, self.filter.certified_delta
