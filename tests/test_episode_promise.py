@@ -104,3 +104,20 @@ def test_shipped_band_files_carry_a_current_episode_record(name):
     if ep["backing"] == "plan-checks":  # the deterministic avoid envs: no failure at all
         assert all(r["failures"] == 0 for r in ev["agents"].values())
     json.dumps(ep)  # JSON-ready
+
+
+def test_hjr_audit_checks_the_band_file_and_its_episode_record(tmp_path, capsys):
+    from hjr.main import main
+    from safety_filter.trust.registry import certificate_path
+    from safety_filter.verification.band import band_path
+
+    assert main(["audit", REACH[0], "--no-rerun"]) == 0
+    out = capsys.readouterr().out
+    assert "band.json: integrity intact, signature valid" in out
+    assert "the default filter is built as recorded" in out
+    raw = json.loads(band_path(certificate_path(REACH[0])).read_text())
+    raw["episode"]["evidence"]["agents"]["zero"]["failures"] += 1  # an edited record
+    edited = tmp_path / "edited.band.json"
+    edited.write_text(json.dumps(raw))
+    assert main(["audit", REACH[0], "--band", str(edited), "--no-rerun"]) == 2
+    assert "episode" in capsys.readouterr().err
