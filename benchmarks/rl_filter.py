@@ -13,7 +13,9 @@ benchmarks/results/rl_filter.json --figures docs/figures``.
 ``--envs`` names shipped verified models (:func:`safety_filter.trust.shipped.load_verified`) whose
 preset is also an env: ``dubins3d-avoid`` (``hj_envs/Dubins3DAvoid-v0``, 3-D) and
 ``multi-vehicle-collision`` (``hj_envs/MultiVehicleCollision-v0``, 9-D), ``dubins3d-avoid-wind``
-and ``air3d`` (the disturbance envs, under their own disturbance). For each env, algorithm
+and ``air3d`` (the disturbance envs, under their own disturbance), and the reach envs
+``dubins3d-reach`` and ``rocket-landing`` (a failure there is a missed deadline or an exit). For
+each env, algorithm
 and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.integrations.sb3.NativeVecEnv`
 (``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.evaluation.rl.train_agent`
 twice, bare and behind the shipped filter (same seed: the same initialisation and the same start
@@ -84,7 +86,8 @@ from safety_filter.integrations.vector import run_first_episodes  # noqa: E402
 from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 from safety_filter.trust.shipped import load_verified  # noqa: E402
 
-ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d")
+ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
+             "dubins3d-reach", "rocket-landing")
 
 
 class EpisodeStamps(BaseCallback):

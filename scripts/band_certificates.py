@@ -68,10 +68,16 @@ def main(argv=None) -> int:
     out.setdefault("models", {})
     for name in args.models:
         t0 = time.perf_counter()
+        bpath = band_path(certificate_path(name))
+        if not args.promise_only and not args.no_write and bpath.is_file():
+            digest = json.loads(certificate_path(name).read_text())["integrity"]["digest"]
+            if json.loads(bpath.read_text()).get("certificate_digest") != digest:
+                print(f"{name}: {bpath.name} belongs to an earlier certificate; replacing it",
+                      flush=True)  # a reshipped model (scripts/ship_model.py): re-band it
+                bpath.unlink()
         vf, cert = load_verified(name)
         env_id = ENV_PRESETS[name][2]
         env = gym.make(env_id)
-        bpath = band_path(certificate_path(name))
         if args.promise_only:
             if not bpath.is_file():
                 raise SystemExit(f"{name}: no band file to add the episode-long record to")
