@@ -1,7 +1,8 @@
 """Where the 9-D filter's restrictiveness comes from: one bare-trained PPO agent behind the filter at
 its certified level and at lower ones (issue 24).
 
-    python benchmarks/filter_levels.py [--model runs/mvc-levels/ppo_bare_seed0.zip] [--out PATH]
+    python benchmarks/filter_levels.py [--model bench-results/filter_levels_ppo_bare_seed0.zip]
+        [--out PATH]
 
 Trains (once; the zip is reused) SB3 PPO on ``hj_envs/MultiVehicleCollision-v0`` bare, 250,000
 steps, 16 native rows, seed 0 (:func:`safety_filter.evaluation.rl.train_agent`, as
@@ -20,7 +21,8 @@ trained) and from 4,096 starts uniform on the certified set (seed 0: where the f
 safety). Records successes, failures, interventions (share of row-steps), rescues, restarts,
 expired plan steps and wall time. Rows merge into ``--out`` (default
 ``bench-results/filter_levels.json``); the committed record is
-``benchmarks/results/filter_levels_9d.json``.
+``benchmarks/results/filter_levels_9d.json``, made with ``--model
+runs/mvc-levels/ppo_bare_seed0.zip``.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _output import add_out_argument, merge_row, say_updating  # noqa: E402
+from _output import add_out_argument, default_out, merge_row, say_updating  # noqa: E402
 
 import hj_envs  # noqa: E402,F401  (registers the env ids)
 from safety_filter import VectorSafetyFilterWrapper  # noqa: E402
@@ -59,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     from safety_filter.evaluation.rl import train_agent
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default=str(ROOT / "runs" / "mvc-levels" / "ppo_bare_seed0.zip"))
+    p.add_argument("--model", default=default_out("filter_levels_ppo_bare_seed0.zip"),
+                   help="the bare PPO agent (trained and saved there when missing)")
     p.add_argument("--env-episodes", type=int, default=1024)
     p.add_argument("--certified-episodes", type=int, default=4096)
     add_out_argument(p, "filter_levels.json", merges=True)
