@@ -101,7 +101,8 @@ MARGIN_SAMPLES = 4096
 #: plan horizons simulated by an avoid filter's plan checks when ``plan_check`` is not given
 #: (``None``) and the system has no disturbance input; reach filters take 0 (a reach plan runs to
 #: the task's deadline), and so do disturbance systems (their check is synchronous, against
-#: every member of the plan adversary family, and did not change Air3D's failures)
+#: every member of the plan adversary family, and left 5 of 6 captures of the previous Air3D
+#: network; the robust backup, BACKUPS below, removed them)
 DEFAULT_PLAN_CHECK = 2
 #: the backup action: ``"value"``, the optimal control ``u*(x, grad V(x, tau))``; ``"robust"``,
 #: the sampled-data robust step, the best of ``u*`` and the action box's corners and centre by
