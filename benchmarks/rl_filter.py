@@ -119,12 +119,9 @@ def learning_curve(stamps: EpisodeStamps, timesteps: int, points: int) -> dict:
     return curve_of(stamps.t, stamps.ret, stamps.failed, timesteps, points)
 
 
-def _levels(env_id: str, vf, cert, margin: float | None) -> tuple[float, float, float]:
-    """(filter level, margin, delta-hat) of the filter ``evaluate`` runs."""
-    probe = VectorSafetyFilterWrapper(
-        gym.make_vec(env_id, num_envs=1, vectorization_mode="vector_entry_point"), vf, cert,
-        margin=margin)
-    return float(probe.filter.delta), float(probe.margin), float(probe.filter.certified_delta)
+def _levels(env) -> tuple[float, float, float]:
+    """(filter level, margin, delta-hat) of a :class:`VectorSafetyFilterWrapper`."""
+    return float(env.filter.delta), float(env.margin), float(env.filter.certified_delta)
 
 
 def _visits(mins: np.ndarray, below_pass: np.ndarray, below_delta: np.ndarray,
@@ -148,11 +145,12 @@ def evaluate(env_id: str, model, vf, cert, margin: float | None, n: int, seed: i
     from seed ``seed + i``), bare or behind the filter: failures, successes, mean return,
     intervention rate, how many starts (and failures from them) lie in the certified set, and
     ``visits`` (module docstring) against the default filter's levels."""
-    level, used_margin, delta = _levels(env_id, vf, cert, margin)
     T = float(vf.system.horizon)
     venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    wrapped = VectorSafetyFilterWrapper(venv, vf, cert, margin=margin)
+    level, used_margin, delta = _levels(wrapped)  # the levels the visits are measured against
     if filtered:
-        venv = VectorSafetyFilterWrapper(venv, vf, cert, margin=margin)
+        venv = wrapped
     obs, _ = venv.reset(seed=seed)
     mins = np.full(n, np.inf)
     below_pass = np.zeros(n, dtype=np.int64)

@@ -80,7 +80,7 @@ def _audit_band(args: argparse.Namespace, cert: dict, cert_path: str, vf, key) -
         print(f"{path}: no band file")
         return True
     try:
-        record = load_band(path, cert, vf, public_key=key if key else None)
+        record = load_band(path, cert, vf, public_key=key or None)
     except ValueError as e:
         raise CLIError(str(e)) from None
     print(f"{path}: integrity intact, signature {'valid' if key else 'not checked'}, bound to "

@@ -79,13 +79,19 @@ def episode_agent(kind: str, vector_env: gym.vector.VectorEnv, seed: int = 0
     raise ValueError(f"unknown agent {kind!r}; known: {PROMISE_AGENTS}")
 
 
-def _episode_shape(vector_env: gym.vector.VectorEnv) -> tuple[int, float]:
-    """(steps per episode, seconds per step) of the env's task."""
-    base = vector_env.unwrapped
+def _default_filter(env_id: str, vf, certificate) -> dict:
+    """What the default filter of ``vf`` on ``env_id`` is, in the record's fields: the env's
+    episode (steps, seconds, horizons), the backing and the filter's settings."""
+    probe = _defaults_env(env_id, 1, vf, certificate)
+    base = probe.unwrapped
     steps = int(getattr(base, "max_episode_steps", 0) or 0)
     if steps <= 0:
         raise ValueError("the env's episodes have no step limit: no episode-long statement")
-    return steps, float(base.task.dt)
+    seconds = steps * float(base.task.dt)
+    T = float(vf.system.horizon)
+    return {"env_id": env_id, "episode_steps": steps, "episode_seconds": seconds, "horizon": T,
+            "horizons": round(seconds / T, 6), "backing": episode_backing(probe.filter, seconds),
+            "filter": _settings(probe)}
 
 
 def episode_backing(filter_, episode_seconds: float) -> str:
@@ -196,12 +202,7 @@ def episode_promise(vf, certificate: Any, env_id: str, episodes: int = 4096, see
             if progress:
                 print(f"  {kind}: {row['failures']}/{row['episodes']} failures, "
                       f"{row['rescues']} rescues, {row['seconds']:.1f} s", flush=True)
-    probe = _defaults_env(env_id, 1, vf, cert)
-    steps, step_s = _episode_shape(probe)
-    T = float(vf.system.horizon)
-    record = {"env_id": env_id, "episode_steps": steps, "episode_seconds": steps * step_s,
-              "horizon": T, "horizons": round(steps * step_s / T, 6),
-              "backing": episode_backing(probe.filter, steps * step_s), "filter": _settings(probe),
+    record = {**_default_filter(env_id, vf, cert),
               "evidence": {"starts": "sample_certified_starts", "episodes": int(episodes),
                            "seed": int(seed), "beta": b, "agents": rows},
               "seconds": round(time.perf_counter() - t0, 2)}
@@ -223,22 +224,18 @@ def audit_episode_promise(record: Mapping, vf, certificate: Any, rerun: bool = T
     diffs: list[str] = []
     cert = dict(certificate)
     env_id = record["env_id"]
-    probe = _defaults_env(env_id, 1, vf, cert)
-    now = _settings(probe)
+    now = _default_filter(env_id, vf, cert)
     rtol = 0.0 if exact else SETTING_RTOL
     for key, was in record["filter"].items():
-        cur = now.get(key)
+        cur = now["filter"].get(key)
         same = (_close(float(was), float(cur), rtol) if isinstance(was, float)
                 and isinstance(cur, float) else was == cur)
         if not same:
             diffs.append(f"filter {key}: record {was!r}, default filter now {cur!r} (the record "
                          "was made under other defaults)")
-    steps, step_s = _episode_shape(probe)
-    backing = episode_backing(probe.filter, steps * step_s)
-    if backing != record["backing"]:
-        diffs.append(f"backing: record {record['backing']!r}, now {backing!r}")
-    if steps != record["episode_steps"]:
-        diffs.append(f"episode steps: record {record['episode_steps']}, env now {steps}")
+    for key in ("backing", "episode_steps"):
+        if record[key] != now[key]:
+            diffs.append(f"{key}: record {record[key]!r}, now {now[key]!r}")
     if not rerun or diffs:
         return diffs
     ev = record["evidence"]

@@ -11,7 +11,18 @@ import torch
 
 from hj_envs.ops import TorchOps
 
-__all__ = ["Lookahead"]
+__all__ = ["Lookahead", "corner_actions"]
+
+
+def corner_actions(like: torch.Tensor) -> list[torch.Tensor]:
+    """The corners of the action box ``[-1, 1]^m``, each expanded to ``like`` (``[R, m]``), in
+    ``itertools.product`` order; only the two opposite corners ``-1`` and ``+1`` when
+    ``2^m > 16``."""
+    m = like.shape[1]
+    corners = (itertools.product((-1.0, 1.0), repeat=m) if 2 ** m <= 16
+               else ((-1.0,) * m, (1.0,) * m))
+    return [torch.tensor(c, dtype=like.dtype, device=like.device).expand_as(like)
+            for c in corners]
 
 
 class Lookahead:
@@ -83,20 +94,14 @@ class Lookahead:
         with torch.no_grad():
             _, grad = self.value_function.value_and_gradient(x, t)
         action = self._action_of_gradient(x, grad)
-        if getattr(self, "backup", "value") == "robust":
+        if self.backup == "robust":
             action = self.robust_step(states, action, tau)
         return action, grad
 
     def robust_candidates(self, action: torch.Tensor) -> list[torch.Tensor]:
         """The actions the robust step compares (``[R, m]`` each): ``action`` (the optimal
-        control's), the corners of ``[-1, 1]^m`` (at most 16: else the two opposite corners) and
-        the centre."""
-        m = action.shape[1]
-        corners = (itertools.product((-1.0, 1.0), repeat=m) if 2 ** m <= 16
-                   else ((-1.0,) * m, (1.0,) * m))
-        out = [action] + [torch.tensor(c, dtype=action.dtype, device=action.device)
-                          .expand_as(action) for c in corners]
-        return out + [torch.zeros_like(action)]
+        control's), the corners of ``[-1, 1]^m`` (:func:`corner_actions`) and the centre."""
+        return [action, *corner_actions(action), torch.zeros_like(action)]
 
     def robust_step(self, states: torch.Tensor, action: torch.Tensor,
                     tau: torch.Tensor | float) -> torch.Tensor:
@@ -109,18 +114,20 @@ class Lookahead:
         (reach: argmin of the max), ties to the earliest candidate. The env holds an action for a
         whole step while a disturbance may react within it; ``u*(x, grad V)`` is optimal for the
         continuous game (``dt -> 0``), this is the discrete-time game's one-step Bellman choice
-        over a few actions, with the look-ahead's own worst case
-        (:meth:`lookahead_value`). ``(2 + 2^m)`` look-aheads of ``2^k`` value queries per row."""
+        over a few actions, with the look-ahead's own worst case (:meth:`lookahead_value`, on
+        every candidate of every row in one batch: one value query of ``(2 + 2^m) R 2^k``
+        rows)."""
         cands = self.robust_candidates(action)
+        c, r = len(cands), action.shape[0]
         if isinstance(tau, torch.Tensor) and tau.ndim:
-            t_next = (tau.to(torch.float64) - self.dt).clamp(min=0.0).to(torch.float32)
+            t_next = (tau.to(torch.float64) - self.dt).clamp(min=0.0).to(torch.float32).repeat(c)
         else:
             t_next = max(float(tau) - self.dt, 0.0)
-        vals = torch.stack([self.lookahead_value(states, self.control_of(a), t_next)[0]
-                            for a in cands], 0)
+        vals, _ = self.lookahead_value(states.repeat(c, 1), self.control_of(torch.cat(cands, 0)),
+                                       t_next)
+        vals = vals.reshape(c, r)
         best = vals.argmax(0) if self.system.mode == "avoid" else vals.argmin(0)
-        rows = torch.arange(action.shape[0], device=action.device)
-        return torch.stack(cands, 0)[best, rows]
+        return torch.stack(cands, 0)[best, torch.arange(r, device=action.device)]
 
     def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
         """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""

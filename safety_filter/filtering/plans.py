@@ -19,12 +19,12 @@ target and its plan passes.
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import torch
 
 from safety_filter.filtering.info import FilterInfo
+from safety_filter.filtering.lookahead import corner_actions
 
 __all__ = ["PLAN_EXPIRY_RTOL", "PLAN_RANDOM_SIGNALS", "PLAN_SIGNAL_PERIOD", "PlanChecks"]
 
@@ -111,13 +111,9 @@ class PlanChecks:
 
     def rescue_candidates(self, backup: torch.Tensor) -> list[torch.Tensor]:
         """Actions tried, in order, where a plan fails its simulation: the backup action itself
-        (``[R, m]``), then the corners of ``[-1, 1]^m`` (when ``2^m <= 16``; else the two
-        opposite corners ``-1`` and ``+1``)."""
-        m = backup.shape[1]
-        corners = (itertools.product((-1.0, 1.0), repeat=m) if 2 ** m <= 16
-                   else ((-1.0,) * m, (1.0,) * m))
-        return [backup] + [torch.tensor(c, dtype=backup.dtype, device=backup.device)
-                           .expand_as(backup) for c in corners]
+        (``[R, m]``), then the corners of ``[-1, 1]^m``
+        (:func:`~safety_filter.filtering.lookahead.corner_actions`)."""
+        return [backup, *corner_actions(backup)]
 
     def check_plans(self, states: torch.Tensor, elapsed: torch.Tensor, info: FilterInfo
                     ) -> FilterInfo:
