@@ -95,6 +95,10 @@ class ControlAffineSystem:
         state_names: one name per state dimension.
         control_names: one name per control dimension.
         periodic_dims: indices of angular dimensions (wrapped to their domain ``[low, high)``).
+        param_dims: indices of parameter dimensions: states with zero dynamics (a layout's
+            obstacle centre and radius, say) that the env draws per episode, the agent observes,
+            the filter reads with the state, and training and verification sample like states;
+            slices and plots fix them (:meth:`fixed_state`).
 
     Instance attributes set by ``__init__`` of the subclass via :meth:`_setup`:
         mode, horizon, control_set, disturbance_set, domain bounds.
@@ -104,6 +108,7 @@ class ControlAffineSystem:
     state_names: ClassVar[tuple[str, ...]] = ()
     control_names: ClassVar[tuple[str, ...]] = ()
     periodic_dims: ClassVar[tuple[int, ...]] = ()
+    param_dims: ClassVar[tuple[int, ...]] = ()
 
     mode: str
     horizon: float
@@ -173,8 +178,44 @@ class ControlAffineSystem:
         """Dimensions whose domain bounds are physical limits: an env episode ends when the state
         leaves them, and reach rollouts under ``domain_exit="reach-fails"`` fail there. Default:
         :attr:`bounded_dims` (the whole box); a system whose other bounds only delimit where
-        states are sampled and trained (the rocket's velocities and rate) narrows it."""
-        return self.bounded_dims
+        states are sampled and trained (the rocket's velocities and rate) narrows it. Parameter
+        dimensions never exit (they do not move)."""
+        return tuple(i for i in self.bounded_dims if i not in self.param_dims)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """The names of :attr:`param_dims`, in order."""
+        return tuple(self.state_names[i] for i in self.param_dims)
+
+    def check_fixed(self, fixed: dict[str, float] | None) -> dict[int, float]:
+        """``{name: value}`` of state dimensions to hold fixed (parameters, usually) as
+        ``{dim: value}``, after checking each name is a state and each value finite and inside
+        the domain (a fixed value outside it has no training or certificate behind it)."""
+        out: dict[int, float] = {}
+        for name, value in (fixed or {}).items():
+            if name not in self.state_names:
+                raise ValueError(f"{self.name}: cannot fix {name!r}: no such state "
+                                 f"(states: {', '.join(self.state_names)})")
+            i = self.state_names.index(name)
+            v = float(value)
+            if not math.isfinite(v):
+                raise ValueError(f"{self.name}: fixed {name} must be finite, got {value}")
+            if not self.domain_low[i] <= v <= self.domain_high[i]:
+                raise ValueError(f"{self.name}: fixed {name} = {v} lies outside its domain "
+                                 f"[{self.domain_low[i]}, {self.domain_high[i]}]")
+            out[i] = v
+        return out
+
+    def fixed_state(self, x: torch.Tensor, fixed: dict[str, float] | None) -> torch.Tensor:
+        """``x`` ``[B, n]`` with the dimensions named in ``fixed`` set to their values (a new
+        tensor; :meth:`check_fixed` checks the names and values)."""
+        dims = self.check_fixed(fixed)
+        if not dims:
+            return x
+        x = x.clone()
+        for i, v in dims.items():
+            x[..., i] = v
+        return x
 
     #: reach mode: the value is a reach-avoid value that must also keep the state inside the
     #: exit box, ``c(x) = max_{i in exit_dims} max(low_i - x_i, x_i - high_i) <= 0`` along the

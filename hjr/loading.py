@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import json
 import os
@@ -40,6 +41,41 @@ def parse_params(items: list[str] | None) -> dict:
         except json.JSONDecodeError:
             params[key] = raw
     return params
+
+
+def parse_fixed(items: list[str] | None) -> dict[str, float]:
+    """``--fix NAME=VALUE`` items (``["ox=0.2", "radius=0.3"]``) as ``{"ox": 0.2, ...}``: the
+    state dimensions (parameters, usually) a slice, a plot or a certificate holds fixed."""
+    fixed: dict[str, float] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise CLIError(f"--fix expects NAME=VALUE, got {item!r}")
+        try:
+            fixed[key] = float(raw)
+        except ValueError:
+            raise CLIError(f"--fix {key}: {raw!r} is not a number") from None
+    return fixed
+
+
+def add_fix_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--fix NAME=VALUE`` (repeatable): hold a parameter dimension at a value."""
+    p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE",
+                   help=f"hold a parameter dimension (e.g. a layout's ox, oy, radius) at a "
+                        f"value: {what} (repeatable)")
+
+
+def slice_model(vf, fixed: dict[str, float]):
+    """``vf`` read on the slice ``fixed`` (:class:`hj_envs.slices.SlicedValueFunction`), or
+    ``vf`` itself when nothing is fixed; a bad name or value is a :class:`CLIError`."""
+    if not fixed:
+        return vf
+    from hj_envs.slices import SlicedValueFunction
+
+    try:
+        return SlicedValueFunction(vf, fixed)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
 
 
 def _import_class(spec: str) -> type:

@@ -6,6 +6,7 @@ from hj_envs.envs.tasks import (
     Air3DEvadeTask,
     CartPoleTrackTask,
     Dubins3DGoalTask,
+    Dubins3DLayoutGoalTask,
     MultiVehicleSwapTask,
     TargetReachTask,
     Task,
@@ -13,7 +14,8 @@ from hj_envs.envs.tasks import (
 from hj_envs.envs.vector import ReachabilityVectorEnv
 
 __all__ = [
-    "ENV_PRESETS", "Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask", "MultiVehicleSwapTask",
+    "ENV_PRESETS", "Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask",
+    "Dubins3DLayoutGoalTask", "MultiVehicleSwapTask",
     "ReachabilityEnv", "ReachabilityVectorEnv", "Task", "TargetReachTask", "build_preset",
     "register_envs",
 ]

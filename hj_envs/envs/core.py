@@ -15,7 +15,7 @@ from hj_envs.integrators import INTEGRATORS
 from hj_envs.ops import FloatOps
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["ReachabilityEnv", "action_to_control", "observation_space_for"]
+__all__ = ["ReachabilityEnv", "action_to_control", "observation_space_for", "with_layout"]
 
 #: observation bounds of the exit dimensions are the domain widened by this fraction of its width
 #: on each side (an episode ends as soon as the state leaves them, so observations stay inside)
@@ -41,6 +41,26 @@ def observation_space_for(system: ControlAffineSystem, task: Task | None = None
         lo_x, hi_x = task.observation_extra_bounds()
         low, high = np.concatenate([low, lo_x]), np.concatenate([high, hi_x])
     return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+
+def with_layout(system: ControlAffineSystem, x: np.ndarray, layout: dict) -> np.ndarray:
+    """The initial state ``x`` ``[n]`` with the parameter dimensions named in ``layout`` (a
+    ``{name: value}`` dict, e.g. ``{"ox": 0.1, "oy": 0.0, "radius": 0.25}``) set; the others keep
+    their drawn values. Names that are not parameter dimensions and values outside the layout
+    box are refused."""
+    if not system.param_dims:
+        raise ValueError(f"{system.name} has no parameter dimensions: no layout to fix")
+    if not isinstance(layout, dict):
+        raise ValueError(f"options['layout'] must be a dict {{name: value}} of "
+                         f"{', '.join(system.param_names)}, got {type(layout).__name__}")
+    bad = [k for k in layout if k not in system.param_names]
+    if bad:
+        raise ValueError(f"options['layout']: {', '.join(map(repr, bad))} not among the layout's "
+                         f"parameters ({', '.join(system.param_names)})")
+    x = np.array(x, dtype=np.float64)
+    for i, v in system.check_fixed(layout).items():
+        x[i] = v
+    return x
 
 
 def action_to_control(system: ControlAffineSystem, action: np.ndarray) -> np.ndarray:
@@ -83,7 +103,9 @@ class ReachabilityEnv(gym.Env):
     Drawn by the task from ``self.np_random``; ``reset(options={"state": x})`` sets it instead. A
     state given that way may lie in the failure set (to evaluate from anywhere): the reset's
     ``info`` then has ``cost = 1.0`` and ``failure = True``, and the episode ends on its first step
-    (with ``terminate_on_failure``). A reach episode whose start lies in the target has reached
+    (with ``terminate_on_failure``). A system with parameter dimensions (a randomised layout)
+    draws them with the state; ``reset(options={"layout": {"ox": 0.1, ...}})`` fixes some or all
+    of them (:func:`with_layout`). A reach episode whose start lies in the target has reached
     it at ``t = 0`` (as the certificate counts it: ``J = min_{k >= 0} l(x_k)``): the reset's
     ``info`` has ``success = True`` and the first step ends the episode with success.
 
@@ -195,8 +217,13 @@ class ReachabilityEnv(gym.Env):
                     f"options['state'] must have {self.system.state_dim} entries, got {x.shape}")
             if not np.all(np.isfinite(x)):
                 raise ValueError("options['state'] must be finite")
+            if "layout" in options:
+                raise ValueError("pass options['state'] or options['layout'], not both (the "
+                                 "state holds the layout)")
         else:
             x = self.task.sample_initial_state(self.np_random)
+            if "layout" in options:
+                x = with_layout(self.system, x, options["layout"])
         self._s = self.system.wrap_columns(x.tolist())
         self._steps = 0
         if self._extra:

@@ -9,6 +9,7 @@ from hj_envs.envs.tasks import (
     Air3DEvadeTask,
     CartPoleTrackTask,
     Dubins3DGoalTask,
+    Dubins3DLayoutGoalTask,
     MultiVehicleSwapTask,
     TargetReachTask,
     Task,
@@ -42,6 +43,8 @@ ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] =
     "rocket-landing": ("rocket-landing", _rocket_task, "hj_envs/RocketLanding-v0"),
     "air3d": ("air3d", Air3DEvadeTask, "hj_envs/Air3D-v0"),
     "cartpole": ("cartpole", CartPoleTrackTask, "hj_envs/CartPoleSafe-v0"),
+    "dubins3d-layout": ("dubins3d-layout", Dubins3DLayoutGoalTask,
+                        "hj_envs/Dubins3DAvoidRandomLayout-v0"),
 }
 
 

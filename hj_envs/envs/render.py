@@ -32,7 +32,7 @@ class Renderer:
             FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
 
-    def _static(self) -> None:
+    def _static(self, s: np.ndarray) -> None:
         ax, sys = self.ax, self.system
         ax.clear()
         ax.set_aspect("equal")
@@ -46,6 +46,8 @@ class Renderer:
         elif sys.name == "dubins3d":
             colour = "tab:red" if sys.mode == "avoid" else "tab:green"
             ax.add_patch(Circle((0, 0), sys.radius, color=colour, alpha=0.5))
+        elif sys.name == "dubins3d-layout":  # this episode's obstacle, read from the state
+            ax.add_patch(Circle((s[3], s[4]), s[5], color="tab:red", alpha=0.5))
         elif sys.name == "rocket-landing":
             w, h = sys.zone_half_width, sys.zone_height
             ax.add_patch(Rectangle((-w, sys.domain_low[1]), 2 * w, h - sys.domain_low[1],
@@ -54,7 +56,7 @@ class Renderer:
             ax.add_patch(Circle((gx, gy), r, color="tab:green", alpha=0.3))
 
     def draw(self, s: np.ndarray):
-        self._static()
+        self._static(s)
         ax, sys = self.ax, self.system
         if sys.name == "multi-vehicle-collision":
             for i in range(3):

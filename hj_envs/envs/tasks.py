@@ -5,7 +5,8 @@ env (torch ``[N]``) share it. Each paper system has a task that an agent can lea
 unsafely:
 
 * ``Dubins3DGoalTask``: drive past the obstacle to a goal on its far side; the straight (greedy)
-  path crosses the obstacle.
+  path crosses the obstacle. ``Dubins3DLayoutGoalTask``: the same with a random obstacle (centre
+  and radius) every episode.
 * ``TargetReachTask``: reach the system's target set before its horizon runs out (Dubins3D reach,
   rocket landing).
 * ``MultiVehicleSwapTask``: three cars swap places through the shared centre.
@@ -29,8 +30,8 @@ import numpy as np
 
 from hj_envs.system import Column, ControlAffineSystem
 
-__all__ = ["Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask", "MultiVehicleSwapTask",
-           "Task", "TargetReachTask"]
+__all__ = ["Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask", "Dubins3DLayoutGoalTask",
+           "MultiVehicleSwapTask", "Task", "TargetReachTask"]
 
 
 class Task:
@@ -148,6 +149,26 @@ class Dubins3DGoalTask(Task):
 
     def params(self):
         return {**super().params(), "goal": list(self.goal), "goal_radius": self.goal_radius}
+
+
+class Dubins3DLayoutGoalTask(Dubins3DGoalTask):
+    """:class:`Dubins3DGoalTask` on :class:`~hj_envs.systems.dubins3d_layout.Dubins3DLayout`: a
+    new obstacle every episode.
+
+    Start: the layout ``(ox, oy, radius)`` uniform over the system's layout box (its parameter
+    dimensions' domain), then the car as in :class:`Dubins3DGoalTask` (``px = -0.8``,
+    ``py ~ U(-0.1, 0.1)``, ``theta ~ U(-0.2, 0.2)``). The layout is part of the state, so the
+    agent observes it and the filter reads it; ``reset(options={"layout": {...}})`` fixes it.
+    Goal, reward and failure as in :class:`Dubins3DGoalTask` (the failure set is the episode's
+    disk).
+    """
+
+    def sample_initial_state(self, rng):
+        car = super().sample_initial_state(rng)
+        sys = self.system
+        low = [sys.domain_low[i] for i in sys.param_dims]
+        high = [sys.domain_high[i] for i in sys.param_dims]
+        return np.concatenate([car, rng.uniform(low, high)])
 
 
 class TargetReachTask(Task):

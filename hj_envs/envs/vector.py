@@ -16,7 +16,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from hj_envs.envs.core import action_to_control, observation_space_for
+from hj_envs.envs.core import action_to_control, observation_space_for, with_layout
 from hj_envs.envs.disturbances import RANDOM_PERIOD, SEED_TAG, make_disturbance
 from hj_envs.envs.presets import build_preset
 from hj_envs.envs.tasks import Task
@@ -169,6 +169,12 @@ class ReachabilityVectorEnv(gym.vector.VectorEnv):
                     f"got {states.shape}")
             if not np.all(np.isfinite(states)):
                 raise ValueError("options['state'] must be finite")
+            if "layout" in options:
+                raise ValueError("pass options['state'] or options['layout'], not both (the "
+                                 "state holds the layout)")
+        elif options and "layout" in options:  # one layout for every row; the cars drawn
+            states = np.stack([with_layout(self.system, self.task.sample_initial_state(r),
+                                           options["layout"]) for r in self._rngs])
         self._reset_rows(np.arange(n), states)
         return self._obs(), {}
 

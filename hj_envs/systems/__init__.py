@@ -9,12 +9,13 @@ from hj_envs.system import ControlAffineSystem
 from hj_envs.systems.air3d import Air3D
 from hj_envs.systems.cartpole import CartPole
 from hj_envs.systems.dubins3d import Dubins3D
+from hj_envs.systems.dubins3d_layout import Dubins3DLayout
 from hj_envs.systems.multi_vehicle import MultiVehicleCollision
 from hj_envs.systems.rocket import RocketLanding
 from hj_envs.systems.single_integrator import SingleIntegrator, analytic_value_function
 
 __all__ = [
-    "Air3D", "CartPole", "DUBINS3D_WIND", "Dubins3D", "MultiVehicleCollision", "RocketLanding",
+    "Air3D", "CartPole", "DUBINS3D_WIND", "Dubins3D", "Dubins3DLayout", "MultiVehicleCollision", "RocketLanding",
     "SYSTEMS", "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
     "system_from_spec",
 ]
@@ -27,6 +28,7 @@ SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
     "dubins3d-avoid": partial(Dubins3D, mode="avoid"),
     "dubins3d-reach": partial(Dubins3D, mode="reach"),
     "dubins3d-avoid-wind": partial(Dubins3D, mode="avoid", wind=DUBINS3D_WIND),
+    "dubins3d-layout": Dubins3DLayout,
     "air3d": Air3D,
     "cartpole": CartPole,
     "multi-vehicle-collision": MultiVehicleCollision,
@@ -89,6 +91,10 @@ def system_from_spec(spec: dict) -> ControlAffineSystem:
     """Rebuild a system from :meth:`ControlAffineSystem.spec` output (as stored in files)."""
     params = dict(spec.get("params", {}))
     name, mode = spec["name"], spec.get("mode")
+    if name.endswith("/slice") and "base" in params:  # hj_envs.slices.ParameterSlice
+        from hj_envs.slices import ParameterSlice
+
+        return ParameterSlice(system_from_spec(params["base"]), params.get("fixed", {}))
     for factory in SYSTEMS.values():
         try:
             candidate = _from_stored(factory, params)

@@ -9,10 +9,15 @@
     hjr plot histogram --learned MODEL --certificate CERT.json --n 2000 --out hist.png
     hjr plot rocket --learned MODEL --certificate CERT.json --out rocket.png
     hjr plot slices --learned MODEL --system my_module:MySystem --out mine.png
+    hjr ground-truth dubins3d-layout --fix ox=0.1 --fix oy=0 --fix radius=0.25 --out lay.npz
+    hjr plot slices --learned dubins3d-layout --fix ox=0.1 --fix oy=0 --fix radius=0.25 \
+        --truth lay.npz --out layout.png
 
 ``--learned`` and ``--truth`` take anything ``hjr verify`` takes (a shipped name, a run directory,
 a model file, a ground-truth ``.npz``); a certificate is checked (integrity and binding to
-``--learned``) before its level is drawn.
+``--learned``) before its level is drawn. ``--fix NAME=VALUE`` holds a parameter dimension (a
+layout's obstacle) at a value: the ground truth is then that layout's grid over the other
+states, and the plot that layout's slices.
 """
 
 from __future__ import annotations
@@ -25,10 +30,13 @@ from pathlib import Path
 from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
 from hjr.loading import (
+    add_fix_argument,
     add_system_arguments,
     load_model,
+    parse_fixed,
     parse_params,
     resolve_system,
+    slice_model,
     system_from_args,
 )
 
@@ -44,6 +52,14 @@ def _cmd_ground_truth(args: argparse.Namespace) -> int:
         raise CLIError("which system? give a registry name (see `hjr list`) or --system "
                        "module:Class")
     system = resolve_system(args.system_name or args.system, parse_params(args.param))
+    fixed = parse_fixed(args.fix)
+    if fixed:  # one layout of a parameterised system: a grid over the other states
+        from hj_envs.slices import ParameterSlice
+
+        try:
+            system = ParameterSlice(system, fixed)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
     try:
         grid = args.grid if len(args.grid) > 1 else args.grid[0]
         vf = solve(system, grid_points=grid, horizon=args.horizon, times=args.times,
@@ -90,8 +106,17 @@ def _generic_slices(plotting, learned, truth, delta, args):
         dim, values = 2, [lo + 0.1 * (hi - lo), 0.5 * (lo + hi), hi - 0.1 * (hi - lo)]
     else:
         dim, values = 0, [0.5 * (float(system.domain_low[0]) + float(system.domain_high[0]))]
+    decorate = None
+    fixed = getattr(system, "fixed", {})
+    if system.name == "dubins3d-layout/slice" and {"ox", "oy", "radius"} <= set(fixed):
+        from matplotlib.patches import Circle
+
+        def decorate(ax):  # the layout's obstacle
+            ax.add_patch(Circle((fixed["ox"], fixed["oy"]), fixed["radius"], fill=False,
+                                color="tab:red", lw=1.2, ls="--"))
     return plotting.plot_brt_slices(system, 0, 1, dim, values, learned=learned, delta=delta,
                                     truth=truth, resolution=args.resolution, title=args.title,
+                                    decorate=decorate,
                                     slice_label=None if dim else "slice", xlim=args.xlim,
                                     ylim=args.ylim)
 
@@ -102,7 +127,20 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     system = system_from_args(args)
     learned = load_model(args.learned, args.device, system) if args.learned else None
     truth = load_model(args.truth, args.device, system) if args.truth else None
-    delta = _delta(args, learned)
+    fixed = parse_fixed(args.fix)
+    if fixed:
+        if args.figure != "slices":
+            raise CLIError("--fix draws a slice of a parameterised system: use hjr plot slices")
+        whole = learned
+        learned = slice_model(learned, fixed) if learned is not None else None
+        if truth is not None and truth.system.param_dims:  # a grid of the whole system
+            truth = slice_model(truth, fixed)
+        try:  # a certificate of this slice binds to the sliced model, a joint one to the whole
+            delta = _delta(args, learned)
+        except ValueError:
+            delta = _delta(args, whole)
+    else:
+        delta = _delta(args, learned)
     kind = args.figure
     if kind == "dubins3d":
         fig = plotting.plot_dubins3d_slices(learned=learned, truth=truth, delta=delta,
@@ -148,6 +186,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    choices=["low", "medium", "high", "very_high"],
                    help="hj_reachability's spatial accuracy (default very_high)")
     p.add_argument("--out", required=True, help="output .npz (the .json is written beside it)")
+    add_fix_argument(p, "the grid is of the other states, that layout's ground truth")
     add_progress_arguments(p)
     p.set_defaults(func=_cmd_ground_truth)
 
@@ -172,6 +211,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--n-trajectories", type=int, default=5, help="rocket trajectories per slice")
     q.add_argument("--dt", type=float, default=0.01, help="rollout step")
     q.add_argument("--seed", type=int, default=0, help="seed of sampled states and trajectories")
+    add_fix_argument(q, "the slices figure draws that layout")
     add_system_arguments(q)
     q.add_argument("--device", default="cpu", help="torch device (default cpu)")
     q.set_defaults(func=_cmd_plot)

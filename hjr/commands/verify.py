@@ -2,12 +2,15 @@
 
     hjr verify MODEL --epsilon 1e-3 --beta 1e-16 [--exact-n] [--robust-k K] --out CERT.json
     hjr verify dubins3d-avoid --epsilon 1e-2 --beta 1e-6 --out cert.json --sign KEY.pem
+    hjr verify dubins3d-layout --fix ox=0.2 --fix oy=0 --fix radius=0.3 --out one-layout.json
 
 ``MODEL`` is a shipped model name (``hjr list``), a run directory, a model ``.json`` /
 ``.safetensors``, a ground-truth ``.npz`` or a published DeepReach network's directory; a user's own
 system is named with ``--system module:Class``. The certificate records the training state of the
 checkpoint (a warning is printed for a run that has not finished). With ``--journal`` an
 interrupted run (Ctrl-C, SIGTERM) keeps every finished shard and the same command resumes it.
+On a parameterised system (a randomised layout) the certificate is the joint one, over states
+and parameters drawn together; ``--fix NAME=VALUE`` makes it the certificate of one layout.
 """
 
 from __future__ import annotations
@@ -18,7 +21,14 @@ import sys
 
 from hjr.commands import add_command, add_progress_arguments
 from hjr.errors import CLIError
-from hjr.loading import add_system_arguments, load_model, system_from_args
+from hjr.loading import (
+    add_fix_argument,
+    add_system_arguments,
+    load_model,
+    parse_fixed,
+    slice_model,
+    system_from_args,
+)
 
 __all__ = ["register"]
 
@@ -63,6 +73,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     set_threads(args.threads)
     vf = load_model(args.model, args.device, system_from_args(args))
     state = training_state(vf)
+    vf = slice_model(vf, parse_fixed(args.fix))  # one layout's certificate, when asked
     _warn_training_state(state)
     try:
         config = RolloutConfig(dt=args.dt, integrator=args.integrator, batch_size=args.batch_size,
@@ -208,6 +219,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fam.add_argument("--adversary-seed", type=int, default=0,
                      help="seed of the signals and the falsifier (default 0; independent of "
                           "--seed, which draws the states)")
+    add_fix_argument(p, "the certificate is for that layout alone")
     p.add_argument("--shard-size", type=int, default=8192, help="states per shard")
     p.add_argument("--dt-check-samples", type=int, default=2000,
                    help="states re-run at dt/2 (0: skip)")

@@ -140,6 +140,7 @@ def verify(
     dt_check_on: str = "domain",
     system=None,
     region: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    fixed: dict[str, float] | None = None,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
     progress: bool = True,
@@ -189,6 +190,13 @@ def verify(
             sensitive test) or ``"recovered"`` (uniform on the final level set).
         system: if given, must be the same system as ``vf.system`` (else ``ValueError``).
         region: optional restriction of the domain ``X`` (``[B, n] -> [B]`` bool), e.g. a bin.
+        fixed: ``{name: value}`` of parameter dimensions to hold fixed (one layout of a
+            parameterised system): the run verifies the slice
+            (:class:`hj_envs.slices.SlicedValueFunction`), so states are sampled, rolled out and
+            certified on that layout alone, and the certificate is for it (its system is the
+            slice and the value fingerprint names the fixed values). Without it, the
+            certificate of a parameterised system is the joint one: states and parameters
+            drawn together, the statement about their joint distribution.
         device, dtype: where and in which precision samples and rollouts run.
         min_acceptance: rejection-sampling acceptance below which a level set counts as
             numerically empty (status ``"empty"``, nothing certified).
@@ -203,6 +211,13 @@ def verify(
     eps, b = _check_unit("epsilon", epsilon), _check_unit("beta", beta)
     k = _check_k(robust_k)
     check_value_function(vf)
+    if fixed:
+        from hj_envs.slices import SlicedValueFunction
+
+        if system is not None and not vf.system.same_as(system):
+            raise ValueError(f"the value function's system {vf.system.spec()} is not the system "
+                             f"verification was asked for, {system.spec()}")
+        vf, system = SlicedValueFunction(vf, fixed), None
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if system is not None and not vf.system.same_as(system):
