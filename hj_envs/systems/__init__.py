@@ -15,7 +15,8 @@ from hj_envs.systems.rocket import RocketLanding
 from hj_envs.systems.single_integrator import SingleIntegrator, analytic_value_function
 
 __all__ = [
-    "Air3D", "CartPole", "DUBINS3D_WIND", "Dubins3D", "Dubins3DLayout", "MultiVehicleCollision", "RocketLanding",
+    "Air3D", "CartPole", "DUBINS3D_WIND", "Dubins3D", "Dubins3DLayout", "MultiVehicleCollision",
+    "RocketLanding",
     "SYSTEMS", "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
     "system_from_spec",
 ]
