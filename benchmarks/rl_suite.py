@@ -24,10 +24,11 @@ package installed); the records are the same either way. At the end it writes th
 ``<!-- rl-suite:begin -->`` and ``<!-- rl-suite:end -->``.
 
 Timesteps per run (:data:`BUDGETS`) were chosen from timed small runs of every env (PPO 8,192
-and SAC 2,048 steps, one seed, the unfiltered, switch, smooth and deployed arms, on the shared
-2-core machine, one thread) extrapolated linearly to about six CPU hours for the whole suite
-(docs/benchmarks.md gives the estimate); ``--scale F`` multiplies them, ``--timesteps N``
-replaces them all.
+and SAC 2,048 steps, one seed, the unfiltered, switch, smooth and deployed arms, at the filter's
+defaults of 2026-12-18 (plan checks, the robust backup on the disturbance systems), on the
+shared 2-core machine, one thread) extrapolated linearly by :func:`estimate_budgets` to six CPU
+hours for the whole suite over eight envs (docs/benchmarks.md gives the estimate); ``--scale F``
+multiplies them, ``--timesteps N`` replaces them all.
 """
 
 from __future__ import annotations
@@ -44,13 +45,18 @@ from _output import default_out  # noqa: E402
 
 #: timesteps per run: env id -> {algo: steps}; ids registered later get DEFAULT_BUDGET
 BUDGETS: dict[str, dict[str, int]] = {
-    "hj_envs/Dubins3DAvoid-v0": {"ppo": 90_112, "sac": 69_632},
-    "hj_envs/Dubins3DAvoidWind-v0": {"ppo": 114_688, "sac": 61_440},
-    "hj_envs/Dubins3DReach-v0": {"ppo": 61_440, "sac": 30_720},
-    "hj_envs/MultiVehicleCollision-v0": {"ppo": 43_008, "sac": 20_480},
-    "hj_envs/RocketLanding-v0": {"ppo": 53_248, "sac": 26_624},
-    "hj_envs/Air3D-v0": {"ppo": 4_096, "sac": 4_096},
-    "hj_envs/CartPoleSafe-v0": {"ppo": 186_368, "sac": 88_064},
+    "hj_envs/Dubins3DAvoid-v0": {"ppo": 92_160, "sac": 43_008},
+    "hj_envs/Dubins3DAvoidWind-v0": {"ppo": 122_880, "sac": 28_672},
+    "hj_envs/Dubins3DReach-v0": {"ppo": 94_208, "sac": 40_960},
+    "hj_envs/MultiVehicleCollision-v0": {"ppo": 43_008, "sac": 22_528},
+    "hj_envs/RocketLanding-v0": {"ppo": 59_392, "sac": 38_912},
+    "hj_envs/Air3D-v0": {"ppo": 63_488, "sac": 34_816},
+    # no shipped model yet, so only its bare arms run; held at the Dubins car's budget (the
+    # extrapolation gives it 389,120 / 194,560 for want of filtered arms), so that filtered
+    # arms added when a model ships cost what the other envs' do
+    "hj_envs/CartPoleSafe-v0": {"ppo": 92_160, "sac": 43_008},
+    # timed with the Dubins car's records (same car, same task, a 6-D network)
+    "hj_envs/Dubins3DAvoidRandomLayout-v0": {"ppo": 92_160, "sac": 43_008},
 }
 DEFAULT_BUDGET = {"ppo": 50_000, "sac": 20_000}
 

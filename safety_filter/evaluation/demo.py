@@ -45,7 +45,7 @@ def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np
 
         return evade
     goals = [(gx, gy) for gx, gy, _ in base.task.goals()]
-    if system.name == "dubins3d":
+    if system.name in ("dubins3d", "dubins3d-layout"):
         cars = [(0, 1, 2)]
     elif system.name == "multi-vehicle-collision":
         cars = [(0, 1, 6), (2, 3, 7), (4, 5, 8)]
@@ -69,7 +69,8 @@ def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str
     """Save a two-panel PNG of ``raw`` and ``filtered`` episode paths (obstacle and goals drawn).
 
     Air3D paths are drawn in the evader's frame: the pursuer's relative position, the capture
-    disk at the origin."""
+    disk at the origin. On a randomised layout each path's own obstacle (read from its first
+    state) is drawn as an outline in the path's colour."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -77,15 +78,20 @@ def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str
     from matplotlib.patches import Circle
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), sharey=True)
-    cars = [(0, 1)] if system.name in ("dubins3d", "air3d") else [(0, 1), (2, 3), (4, 5)]
+    single = system.name in ("dubins3d", "air3d", "dubins3d-layout")
+    cars = [(0, 1)] if single else [(0, 1), (2, 3), (4, 5)]
     for ax, stats, title in ((axes[0], raw, "greedy agent"), (axes[1], filtered, "with safety filter")):
         if system.name in ("dubins3d", "air3d"):
             ax.add_patch(Circle((0, 0), system.radius, color="tab:red", alpha=0.4))
         for gx, gy, r in goals:
             ax.add_patch(Circle((gx, gy), r, color="tab:green", alpha=0.3))
-        for path in stats.paths:
+        layout = system.name == "dubins3d-layout"
+        for j, path in enumerate(stats.paths):
+            if layout:  # this episode's obstacle
+                ax.add_patch(Circle((path[0, 3], path[0, 4]), path[0, 5], fill=False,
+                                    color=f"C{j % 10}", alpha=0.6, lw=0.8))
             for k, (ix, iy) in enumerate(cars):
-                ax.plot(path[:, ix], path[:, iy], lw=0.8, color=f"C{k}")
+                ax.plot(path[:, ix], path[:, iy], lw=0.8, color=f"C{j % 10 if layout else k}")
         ax.set_title(f"{title}: {stats.failures}/{len(stats.returns)} failures")
         if system.name == "air3d":
             ax.set_xlabel("pursuer x relative to the evader")

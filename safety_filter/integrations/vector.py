@@ -211,7 +211,7 @@ def vector_pursuit_policy(vector_env: gym.vector.VectorEnv, gain: float = 3.0):
 
         return evade
     goals = [(gx, gy) for gx, gy, _ in base.task.goals()]
-    cars = {"dubins3d": [(0, 1, 2)],
+    cars = {"dubins3d": [(0, 1, 2)], "dubins3d-layout": [(0, 1, 2)],
             "multi-vehicle-collision": [(0, 1, 6), (2, 3, 7), (4, 5, 8)]}.get(base.system.name)
     if cars is None:
         raise ValueError(f"no pursuit agent for {base.system.name!r}")
