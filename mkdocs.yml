@@ -68,6 +68,7 @@ nav:
   - Safety filter: safety-filter.md
   - Verification and certificates: verification.md
   - Games and disturbances: games.md
+  - Randomised layouts: layouts.md
   - Training and refinement: training.md
   - Adding a system: adding-a-system.md
   - Command line: cli.md

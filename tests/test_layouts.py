@@ -183,10 +183,12 @@ def test_one_layout_certificate_is_for_the_slice(system):
     assert res.system_spec["name"] == "dubins3d-layout/slice"
     assert res.system_spec["params"]["fixed"] == LAYOUT
     assert res.value_fingerprint["fixed"] == LAYOUT
+    assert "ox = 0.1, oy = -0.05, radius = 0.22 fixed" in res.guarantee
     # the joint certificate of the same value function binds to the whole system
     joint = verify(vf, 0.1, 1e-2, seed=0, progress=False, dt_check_samples=0, threads=1)
     assert joint.system_spec["name"] == "dubins3d-layout" and "fixed" not in \
         joint.value_fingerprint
+    assert "joint domain of states and parameters (ox, oy, radius)" in joint.guarantee
 
 
 def test_cli_fix_arguments():

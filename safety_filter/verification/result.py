@@ -141,15 +141,33 @@ class VerificationResult:
         return (f", against every member of the adversary family: {'; '.join(parts)}{seed}; "
                 "this is not a worst case over all disturbance signals")
 
+    def _domain_word(self) -> str:
+        """``domain``; for one layout of a parameterised system the layout it is fixed at, and
+        for a parameterised system's joint certificate the joint domain."""
+        spec = self.system_spec or {}
+        if str(spec.get("name", "")).endswith("/slice"):
+            fixed = spec.get("params", {}).get("fixed", {})
+            return "domain (" + ", ".join(f"{k} = {v:g}" for k, v in fixed.items()) + " fixed)"
+        try:
+            from hj_envs.systems import system_from_spec  # noqa: PLC0415
+
+            names = system_from_spec(spec).param_names
+        except (KeyError, TypeError, ValueError):
+            names = ()
+        if names:
+            return f"joint domain of states and parameters ({', '.join(names)})"
+        return "domain"
+
     @property
     def guarantee(self) -> str:
         """The statement this result supports, in words."""
         T = self.horizon
+        dom = self._domain_word()
         if self.mode == "avoid":
-            rec, bad = (f"{{x in domain : V(x, T={T:g}) > {_fmt(self.delta)}}}",
+            rec, bad = (f"{{x in {dom} : V(x, T={T:g}) > {_fmt(self.delta)}}}",
                         "enters the unsafe target within the horizon")
         else:
-            rec, bad = (f"{{x in domain : V(x, T={T:g}) < {_fmt(self.delta)}}}",
+            rec, bad = (f"{{x in {dom} : V(x, T={T:g}) < {_fmt(self.delta)}}}",
                         "fails to reach the goal within the horizon"
                         + (" without leaving the domain" + self._exit_note()
                            if self.rollout.get("domain_exit") == "reach-fails" else ""))
