@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     add_out_argument(p, "layout_filter.json")
     add_force_argument(p)
     args = p.parse_args(argv)
-    check_new(args.out, args.force)
+    check_new(args.out, force=args.force)
     out_path = Path(args.out)
     import torch
 

@@ -228,3 +228,19 @@ def test_layout_scores_of_a_layouts_own_grid_are_exact(system, tmp_path):
     moved[:, 1] += 0.05
     agree = ((grid.value(xs, 1.0) > 0) == (car.value(moved, 1.0) > 0)).float().mean()
     assert agree > 0.99
+
+
+def test_shipped_layout_model_matches_each_layouts_grid():
+    """The shipped network against two layouts' own (coarse) grids: the per-layout BRT is learned,
+    not one averaged obstacle (a network that ignored the parameters would miss the moved and
+    resized disks)."""
+    pytest.importorskip("hj_reachability")
+    from training import load_pretrained
+    from training.evaluate import layout_scores
+
+    vf = load_pretrained("dubins3d-layout")
+    lays = [{"ox": -0.1, "oy": 0.2, "radius": 0.15}, {"ox": 0.3, "oy": -0.2, "radius": 0.3}]
+    out = layout_scores(vf, lays, 31, 20_000, cache_dir=None)
+    for row in out["layouts"]:
+        assert row["iou"] >= 0.93, row  # the 101^3 figures are in benchmarks/results
+        assert row["false_safe"] <= 0.01, row

@@ -24,6 +24,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
         system = make_system(name)
         rows.append({"system": name, "mode": system.mode, "state_dim": system.state_dim,
                      "state": list(system.state_names), "control_dim": system.control_dim,
+                     "layout": list(system.param_names),
                      "params": system.params(), "env_id": env_ids.get(name),
                      "shipped_model": name if name in shipped else None,
                      "shipped_model_verified": bool(shipped.get(name)),
@@ -34,6 +35,9 @@ def _cmd_list(args: argparse.Namespace) -> int:
     for r in rows:
         print(f"{r['system']}  ({r['mode']}, n={r['state_dim']}, m={r['control_dim']})")
         print(f"    state:  {', '.join(r['state'])}")
+        if r["layout"]:
+            print(f"    layout: {', '.join(r['layout'])} (parameter dimensions: drawn per "
+                  "episode, fixed with --fix NAME=VALUE)")
         print(f"    params: {', '.join(f'{k}={v}' for k, v in r['params'].items())}")
         print(f"    env:    {r['env_id'] or 'none (no Gymnasium env is registered for it)'}")
         if r["shipped_model_verified"]:
