@@ -36,7 +36,7 @@ def _same(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("param", ["vanilla", "exact"])
+@pytest.mark.parametrize("param", ["vanilla", "exact", "tube"])
 def test_same_seed_same_losses(tmp_path, param):
     system = hj_envs.make_system("dubins3d-reach")
     cfg = TrainConfig(**TINY, parameterization=param)

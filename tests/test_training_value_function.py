@@ -41,7 +41,7 @@ def test_siren_init_bounds_and_seed():
 
 
 @pytest.mark.parametrize("name", SYSTEMS)
-@pytest.mark.parametrize("param", ["vanilla", "residual", "exact"])
+@pytest.mark.parametrize("param", ["vanilla", "residual", "exact", "tube"])
 def test_fast_gradient_matches_autograd(name, param):
     system = hj_envs.make_system(name)
     vf = random_value_function(system, width=32, depth=2, seed=1, parameterization=param,
@@ -66,6 +66,28 @@ def test_fast_gradient_matches_autograd(name, param):
         _, g32 = vf32.value_and_gradient(x.float(), tau.float())
     _, g32a = ValueFunction.value_and_gradient(vf32, x.float(), tau.float())
     assert (g32 - g32a).abs().max().item() <= 1e-5 * (1 + g32a.abs().max().item())
+
+
+@pytest.mark.parametrize("name", ["cartpole", "dubins3d-avoid", "rocket-landing"])
+def test_tube_form_never_exceeds_the_target_and_starts_on_it(name):
+    """``V = l - tau a softplus(N)``: ``V(x, 0) = l(x)`` and ``V <= l`` for every weight, as a
+    tube's value (the minimum of ``l`` along the path) must; the exact form with the same
+    weights is ``l + tau a N``."""
+    system = hj_envs.make_system(name)
+    x = system.sample_domain(2048, torch.Generator().manual_seed(5))
+    lx = system.target(x)
+    for seed in range(3):
+        tube = random_value_function(system, width=32, depth=2, seed=seed, parameterization="tube",
+                                     output_scale=20.0)
+        exact = random_value_function(system, width=32, depth=2, seed=seed,
+                                      parameterization="exact", output_scale=20.0)
+        with torch.no_grad():
+            assert torch.allclose(tube.value(x, 0.0), lx)
+            for tau in (0.3, 1.0):
+                assert bool((tube.value(x, tau) <= lx + 1e-6).all())
+                n = (exact.value(x, tau) - lx) / (tau * 20.0)  # the shared network's output
+                want = lx - tau * 20.0 * torch.nn.functional.softplus(n)
+                assert torch.allclose(tube.value(x, tau), want, atol=1e-4)
 
 
 def test_gradient_differentiable_for_training():

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from training.value_function import PARAMETERIZATIONS
+from training.value_function import PARAMETERIZATIONS, TERMINAL_BUILT_IN
 
 #: config fields that change how a run is executed or reported, never its numbers (on one
 #: device): a resumed run may set them differently
@@ -40,7 +40,8 @@ class TrainConfig:
     depth: int = _f(3, "hidden layers (width x width sine layers after the first)")
     omega_0: float = _f(30.0, "SIREN frequency omega_0 (all sine layers)")
     parameterization: str = _f("exact", "value form: vanilla (a*NN+b), residual (l+a*NN), "
-                                        "exact (l+tau*a*NN)")
+                                        "exact (l+tau*a*NN), tube (l-tau*a*softplus(NN): "
+                                        "V <= l by construction)")
     output_scale: float = _f(1.0, "a: scale of the network output in the value")
     output_offset: float = _f(0.0, "b: offset of the value (vanilla only)")
     periodic_embedding: bool = _f(True, "feed periodic state dims as (sin, cos)")
@@ -112,12 +113,12 @@ class TrainConfig:
              "grad_clip and boundary_weight must be >= 0")
         need(self.parameterization == "vanilla" or self.output_offset == 0.0,
              "output_offset is only used by the vanilla parameterization")
-        if self.parameterization != "exact":
+        if self.parameterization not in TERMINAL_BUILT_IN:
             need(self.boundary_points >= 1, "vanilla/residual need boundary_points >= 1")
 
     @property
     def effective_pretrain_steps(self) -> int:
-        return 0 if self.parameterization == "exact" else self.pretrain_steps
+        return 0 if self.parameterization in TERMINAL_BUILT_IN else self.pretrain_steps
 
     @property
     def total_steps(self) -> int:

@@ -57,7 +57,7 @@ from hj_envs.cpu import use_threads
 from hj_envs.fileio import atomic_write_bytes, atomic_write_json
 from training.io import load_value_function, save_value_function
 from training.losses import hjb_residual, reduce, rollout_bound_loss
-from training.value_function import NeuralValueFunction
+from training.value_function import TERMINAL_BUILT_IN, NeuralValueFunction
 
 __all__ = ["RefineConfig", "RefineResult", "RoundEvaluation", "refine"]
 
@@ -294,7 +294,7 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
         v, gx, gt = vf.value_gradient_dtau(x.to(device), tau.to(device))
         pde = reduce(hjb_residual(system, x.to(device), v, gx, gt), config.loss_norm)
         loss = pde
-        if vf.parameterization != "exact":  # the terminal condition V(x, 0) = l(x) is not built in
+        if vf.parameterization not in TERMINAL_BUILT_IN:  # V(x, 0) = l(x) is not built in
             x0 = xs[0][: max(1, config.points // 4)]
             v0 = vf.value(x0.to(device), torch.zeros(x0.shape[0], device=device), grad=True)
             loss = loss + config.boundary_weight * reduce(v0 - system.target(x0.to(device)),
@@ -396,8 +396,8 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
         # fields added later: what runs written before them did
         had = {"boundary_weight": 0.0, "failure_weight": None, **st["config"]}
         ignore = set(RefineConfig.NON_SEMANTIC)
-        if vf.parameterization == "exact":
-            ignore.add("boundary_weight")  # the exact form has no terminal loss
+        if vf.parameterization in TERMINAL_BUILT_IN:
+            ignore.add("boundary_weight")  # the exact and tube forms have no terminal loss
         diff = {k: (had.get(k), v) for k, v in want.items()
                 if had.get(k) != v and k not in ignore}
         if diff:

@@ -21,6 +21,7 @@ import torch
 
 from hj_envs.system import ControlAffineSystem
 from training.config import TrainConfig
+from training.value_function import TERMINAL_BUILT_IN
 
 __all__ = ["Batch", "Sampler", "kink_states", "tau_max_at", "top_residual"]
 
@@ -66,8 +67,8 @@ class Sampler:
         tmax = tau_max_at(cfg, sysm.horizon, step)
         x = sysm.sample_domain(cfg.points, g)
         tau = torch.rand(cfg.points, generator=g) * tmax
-        x0 = sysm.sample_domain(cfg.boundary_points, g) if cfg.parameterization != "exact" \
-            else None
+        x0 = sysm.sample_domain(cfg.boundary_points, g) \
+            if cfg.parameterization not in TERMINAL_BUILT_IN else None
         xk = tauk = None
         if cfg.kink_points:
             xk = kink_states(sysm, cfg.kink_points, cfg.kink_smoothing, g)

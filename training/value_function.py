@@ -17,7 +17,10 @@ Parameterisations, with ``N = NN(e)`` the scalar network output and ``a`` ``outp
 
 * ``vanilla``:  ``V = a N + b``                (needs a boundary loss at ``tau = 0``);
 * ``residual``: ``V = l(x) + a N``;
-* ``exact``:    ``V = l(x) + tau a N``          (``V(x, 0) = l(x)`` by construction).
+* ``exact``:    ``V = l(x) + tau a N``          (``V(x, 0) = l(x)`` by construction);
+* ``tube``:     ``V = l(x) - tau a softplus(N)``  (``V(x, 0) = l(x)`` and ``V <= l`` by
+  construction: a tube's value is the minimum of ``l`` along the path, so it never exceeds
+  ``l``; the exact form learns that only through the loss, and on the cart-pole it does not).
 
 :meth:`NeuralValueFunction.value_and_gradient` returns ``V`` and ``dV/dx`` from one forward pass and
 the analytic backward chain (:meth:`training.networks.Siren.forward_with_input_gradient`) composed
@@ -26,7 +29,9 @@ with the encoding's Jacobian and the ``l(x)`` / ``tau`` terms:
     dV/dx_i = [residual, exact: dl/dx_i] + c(tau) a sum_j (dN/de_j)(de_j/dx_i),
     dV/dtau = [exact: a N] + c(tau) a (dN/de_0) / time_scale,
 
-with ``c = tau`` for ``exact`` and ``1`` otherwise. Under ``torch.no_grad`` no graph is built (the
+with ``c = tau`` for ``exact`` and ``1`` otherwise; for ``tube``, with ``s = softplus(N)`` and
+``s' = sigmoid(N)``, ``dV/dx_i = dl/dx_i - tau a s' sum_j (dN/de_j)(de_j/dx_i)`` and
+``dV/dtau = -a s - tau a s' (dN/de_0) / time_scale``. Under ``torch.no_grad`` no graph is built (the
 hot path of verification rollouts); under autograd the result is differentiable (training).
 """
 
@@ -43,10 +48,12 @@ from hj_envs.system import ControlAffineSystem
 from hj_envs.value import ValueFunction, as_tau
 from training.networks import Siren
 
-__all__ = ["PARAMETERIZATIONS", "InputEncoding", "NeuralValueFunction", "random_value_function",
-           "weights_bytes"]
+__all__ = ["PARAMETERIZATIONS", "TERMINAL_BUILT_IN", "InputEncoding", "NeuralValueFunction",
+           "random_value_function", "weights_bytes"]
 
-PARAMETERIZATIONS = ("vanilla", "residual", "exact")
+PARAMETERIZATIONS = ("vanilla", "residual", "exact", "tube")
+#: the forms with ``V(x, 0) = l(x)`` built in (no boundary loss, no pretraining)
+TERMINAL_BUILT_IN = ("exact", "tube")
 
 
 @dataclass(frozen=True)
@@ -147,7 +154,7 @@ class NeuralValueFunction(ValueFunction):
     Args:
         system: the system ``V`` belongs to (supplies ``l(x)`` and the domain).
         net: a :class:`Siren` with ``in_features == encoding.in_features`` and one output.
-        parameterization: ``"vanilla" | "residual" | "exact"``.
+        parameterization: ``"vanilla" | "residual" | "exact" | "tube"``.
         encoding: input encoding; default :meth:`InputEncoding.for_system`.
         output_scale: ``a``; output_offset: ``b`` (``vanilla`` only).
         metadata: free-form dict kept with the model (training config, provenance).
@@ -246,6 +253,8 @@ class NeuralValueFunction(ValueFunction):
         if self.parameterization == "vanilla":
             return a * n + self.output_offset
         lx = self.system.target(x)
+        if self.parameterization == "tube":
+            return lx - tau * a * torch.nn.functional.softplus(n)
         return lx + (tau * a * n if self.parameterization == "exact" else a * n)
 
     # ------------------------------------------------------------------ public API
@@ -288,6 +297,12 @@ class NeuralValueFunction(ValueFunction):
         else:
             if self.parameterization == "residual":
                 v, gx, gt = lx + a * nval, gl + a * gn_x, a * gn_t
+            elif self.parameterization == "tube":
+                sp = torch.nn.functional.softplus(nval)
+                sg = torch.sigmoid(nval)
+                v = lx - t * a * sp
+                gx = gl - (t * a * sg).unsqueeze(-1) * gn_x
+                gt = -a * sp - t * a * sg * gn_t
             else:
                 ta = (t * a).unsqueeze(-1)
                 v = lx + t * a * nval
