@@ -244,3 +244,24 @@ def test_shipped_layout_model_matches_each_layouts_grid():
     for row in out["layouts"]:
         assert row["iou"] >= 0.93, row  # the 101^3 figures are in benchmarks/results
         assert row["false_safe"] <= 0.01, row
+
+
+def test_cli_ground_truth_and_plot_of_one_layout(tmp_path, capsys):
+    pytest.importorskip("hj_reachability")
+    from hj_envs.ground_truth import load_ground_truth
+    from hjr.main import main
+
+    fix = ["--fix", "ox=0.1", "--fix", "oy=-0.05", "--fix", "radius=0.22"]
+    out = tmp_path / "lay.npz"
+    assert main(["ground-truth", "dubins3d-layout", *fix, "--grid", "21", "--times", "3",
+                 "--out", str(out)]) == 0
+    gt = load_ground_truth(out)  # rebuilt from the stored slice spec
+    assert gt.system.name == "dubins3d-layout/slice" and gt.system.fixed == LAYOUT
+    png = tmp_path / "lay.png"
+    assert main(["plot", "slices", "--learned", "dubins3d-layout", *fix, "--truth", str(out),
+                 "--resolution", "21", "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
+    capsys.readouterr()
+    assert main(["plot", "slices", "--learned", "dubins3d-layout", "--fix", "px=0.1",
+                 "--out", str(png)]) == 2
+    assert "not parameter dimensions" in capsys.readouterr().err
