@@ -137,6 +137,16 @@ def test_env_draws_a_layout_per_episode_and_options_fix_it():
     assert info["failure"] and obs[0] == pytest.approx(-0.3, abs=0.6 * 0.05 + 1e-6)
 
 
+def test_observation_bounds_of_the_layout_are_its_box(system):
+    env = gym.make(ENV_ID)
+    space = env.observation_space
+    for i in system.param_dims:
+        assert space.low[i] == np.float32(system.domain_low[i])
+        assert space.high[i] == np.float32(system.domain_high[i])
+    for _ in range(20):
+        assert space.contains(env.reset()[0])
+
+
 def test_other_systems_have_no_layout_to_fix():
     env = gym.make("hj_envs/Dubins3DAvoid-v0")
     with pytest.raises(ValueError, match="no parameter dimensions"):

@@ -22,7 +22,7 @@ __all__ = ["ReachabilityEnv", "action_to_control", "observation_space_for", "wit
 OBS_MARGIN = 0.1
 #: other non-periodic dimensions (the rocket's velocities and rate) may leave the domain; their
 #: bounds are widened by this many widths (the rocket's rate, +-10 rad/s, gets +-210: 2.8 s of
-#: full torque from rest, past its 1 s episodes)
+#: full torque from rest, past its 1 s episodes); parameter dimensions keep their box exactly
 OBS_FREE_MARGIN = 10.0
 
 
@@ -33,6 +33,7 @@ def observation_space_for(system: ControlAffineSystem, task: Task | None = None
     exits = np.zeros(system.state_dim, dtype=bool)
     exits[list(system.exit_dims)] = True
     margin = np.where(exits, OBS_MARGIN, OBS_FREE_MARGIN) * (high - low)
+    margin[list(system.param_dims)] = 0.0  # parameters never move: their box is exact
     periodic = np.zeros(system.state_dim, dtype=bool)
     periodic[list(system.periodic_dims)] = True
     low = np.where(periodic, low, low - margin)
