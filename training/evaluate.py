@@ -87,7 +87,7 @@ def layout_scores(vf: ValueFunction, layouts: list[dict[str, float]], grid_point
     ``epsilon`` bounds."""
     from hj_envs.ground_truth import solve
     from hj_envs.metrics import compare_sets
-    from hj_envs.slices import ParameterSlice, SlicedValueFunction
+    from hj_envs.slices import SlicedValueFunction
 
     rows = []
     for lay in layouts:
@@ -95,7 +95,7 @@ def layout_scores(vf: ValueFunction, layouts: list[dict[str, float]], grid_point
         if cache_dir is not None:
             truth = ground_truth(sliced.system, grid_points, cache_dir)
         else:
-            truth = solve(ParameterSlice(vf.system, lay), grid_points=grid_points, times=11)
+            truth = solve(sliced.system, grid_points=grid_points, times=11)
         with torch.no_grad():
             res = compare_sets(sliced, truth, delta=delta, n_samples=n_samples, seed=seed)
         row = {"layout": dict(lay), "iou": res.iou, "false_safe": res.false_safe,

@@ -211,18 +211,15 @@ def verify(
     eps, b = _check_unit("epsilon", epsilon), _check_unit("beta", beta)
     k = _check_k(robust_k)
     check_value_function(vf)
-    if fixed:
-        from hj_envs.slices import SlicedValueFunction
-
-        if system is not None and not vf.system.same_as(system):
-            raise ValueError(f"the value function's system {vf.system.spec()} is not the system "
-                             f"verification was asked for, {system.spec()}")
-        vf, system = SlicedValueFunction(vf, fixed), None
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if system is not None and not vf.system.same_as(system):
         raise ValueError(f"the value function's system {vf.system.spec()} is not the system "
                          f"verification was asked for, {system.spec()}")
+    if fixed:  # one layout: verify the slice (its system and fingerprint name the layout)
+        from hj_envs.slices import SlicedValueFunction
+
+        vf = SlicedValueFunction(vf, fixed)
     if max_iterations is None:
         max_iterations = DEFAULT_MAX_ITERATIONS[method]
     if isinstance(max_iterations, bool) or int(max_iterations) < 1:
