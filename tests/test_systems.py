@@ -12,7 +12,7 @@ from hj_envs.integrators import step_tensor
 from hj_envs.sets import Ball, Box
 
 SYSTEM_NAMES = ["dubins3d-avoid", "dubins3d-reach", "multi-vehicle-collision", "rocket-landing",
-                "single-integrator", "cartpole"]
+                "single-integrator", "cartpole", "quadrotor2d"]
 
 
 def dense_controls(control_set, per_dim: int) -> torch.Tensor:
@@ -76,7 +76,9 @@ def test_rk4_is_fourth_order(name):
     lo, hi = system.control_low.double(), system.control_high.double()
     u = lo + (hi - lo) * torch.rand(16, system.control_dim, generator=g, dtype=torch.float64)
     u = torch.tensor(system.control_set.project(u.numpy()))
-    horizon = 0.4 if system.name != "rocket-landing" else 0.2
+    # the rocket and the quadrotor (597 rad/s^2 of pitch authority) need a shorter segment to be
+    # in RK4's asymptotic regime at 8 steps
+    horizon = {"rocket-landing": 0.2, "quadrotor2d": 0.05}.get(system.name, 0.4)
 
     def run(n):
         x = x0.clone()

@@ -8,6 +8,7 @@ from hj_envs.envs.tasks import (
     Dubins3DGoalTask,
     Dubins3DLayoutGoalTask,
     MultiVehicleSwapTask,
+    Quadrotor2DGoalTask,
     TargetReachTask,
     Task,
 )
@@ -15,7 +16,7 @@ from hj_envs.envs.vector import ReachabilityVectorEnv
 
 __all__ = [
     "ENV_PRESETS", "Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask",
-    "Dubins3DLayoutGoalTask", "MultiVehicleSwapTask",
+    "Dubins3DLayoutGoalTask", "MultiVehicleSwapTask", "Quadrotor2DGoalTask",
     "ReachabilityEnv", "ReachabilityVectorEnv", "Task", "TargetReachTask", "build_preset",
     "register_envs",
 ]

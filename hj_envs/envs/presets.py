@@ -11,6 +11,7 @@ from hj_envs.envs.tasks import (
     Dubins3DGoalTask,
     Dubins3DLayoutGoalTask,
     MultiVehicleSwapTask,
+    Quadrotor2DGoalTask,
     TargetReachTask,
     Task,
 )
@@ -45,6 +46,7 @@ ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] =
     "cartpole": ("cartpole", CartPoleTrackTask, "hj_envs/CartPoleSafe-v0"),
     "dubins3d-layout": ("dubins3d-layout", Dubins3DLayoutGoalTask,
                         "hj_envs/Dubins3DAvoidRandomLayout-v0"),
+    "quadrotor2d": ("quadrotor2d", Quadrotor2DGoalTask, "hj_envs/Quadrotor2DAvoid-v0"),
 }
 
 

@@ -48,6 +48,10 @@ class Renderer:
             ax.add_patch(Circle((0, 0), sys.radius, color=colour, alpha=0.5))
         elif sys.name == "dubins3d-layout":  # this episode's obstacle, read from the state
             ax.add_patch(Circle((s[3], s[4]), s[5], color="tab:red", alpha=0.5))
+        elif sys.name == "quadrotor2d":  # the room seen from the side: floor, roof, obstacle
+            ax.add_patch(Circle(sys.obstacle, sys.obstacle_radius, color="tab:red", alpha=0.5))
+            for z in (sys.ground, sys.ceiling):
+                ax.axhline(z, color="tab:red", alpha=0.5)
         elif sys.name == "rocket-landing":
             w, h = sys.zone_half_width, sys.zone_height
             ax.add_patch(Rectangle((-w, sys.domain_low[1]), 2 * w, h - sys.domain_low[1],
@@ -71,6 +75,12 @@ class Renderer:
             pole = 2.0 * sys.half_length
             ax.plot([s[0], s[0] + pole * math.sin(s[2])], [0.2, 0.2 + pole * math.cos(s[2])],
                     color="tab:brown", linewidth=3)
+        elif sys.name == "quadrotor2d":  # the airframe (arm to arm) and its thrust direction
+            arm = 0.12  # drawn larger than the Crazyflie's 4 cm so that it shows
+            c, sn = math.cos(s[2]), math.sin(s[2])
+            ax.plot([s[0] - arm * c, s[0] + arm * c], [s[1] + arm * sn, s[1] - arm * sn],
+                    color="tab:blue", linewidth=3)
+            self._arrow(s[0], s[1], math.pi / 2 - s[2], 0.2, "k")
         else:
             th = s[2] if sys.state_dim > 2 and 2 in sys.periodic_dims else None
             if th is None:

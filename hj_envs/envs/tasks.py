@@ -14,6 +14,8 @@ unsafely:
   ahead and closing, chases it; the straight path meets the pursuer.
 * ``CartPoleTrackTask``: the cart tracks a set-point that sweeps close to the track's ends, faster
   than the pole allows; a tracking controller tips the pole or runs off the track.
+* ``Quadrotor2DGoalTask``: the planar quadrotor flies across the room to a goal behind the
+  obstacle; the straight (greedy) path meets the obstacle.
 
 Conventions for every task: ``failure`` marks states in the failure set (``info["cost"] = 1``);
 ``success`` ends an episode with ``success_bonus``; leaving the domain ends it too (a failure for
@@ -31,7 +33,7 @@ import numpy as np
 from hj_envs.system import Column, ControlAffineSystem
 
 __all__ = ["Air3DEvadeTask", "CartPoleTrackTask", "Dubins3DGoalTask", "Dubins3DLayoutGoalTask",
-           "MultiVehicleSwapTask", "Task", "TargetReachTask"]
+           "MultiVehicleSwapTask", "Quadrotor2DGoalTask", "Task", "TargetReachTask"]
 
 
 class Task:
@@ -425,6 +427,78 @@ class CartPoleTrackTask(Task):
     def params(self):
         return {**super().params(), "amplitude": self.amplitude, "period": self.period,
                 "tracking_scale": self.tracking_scale}
+
+
+class Quadrotor2DGoalTask(Task):
+    """Planar quadrotor (:class:`~hj_envs.systems.quadrotor2d.PlanarQuadrotor`): fly from the
+    left of the room to a goal on the right, past the obstacle that stands on the straight line.
+
+    Start: ``x = -1.5``, ``z ~ U(0.9, 1.1)``, and the pitch, the velocities and the pitch rate
+    each uniform in ``[-0.05, 0.05]`` (near hover). Goal: the disk of radius ``goal_radius``
+    (0.15 m) at ``(1.5, 1.0)`` in the ``x-z`` plane, the obstacle's centre ``(0, 1)`` between.
+    Reward: the decrease of the distance to the goal divided by ``dt`` m (about +1 a step at 1
+    m/s straight at it), plus ``success_bonus`` on arrival. Failure: the ground, the ceiling or
+    the obstacle (the system's ``l(x) <= 0``). Episodes last safe-control-gym's 5 s at its
+    60 Hz control rate (300 steps of 1/60 s); leaving the room's sides (``|x| > 2``) ends one.
+    """
+
+    dt = 1.0 / 60.0
+    max_episode_steps = 300
+
+    #: gains of :meth:`tracking_action`: position (1/s^2, 1/s), the acceleration it asks for at
+    #: most (m/s^2), attitude (1/s^2, 1/s; natural frequency 20 rad/s, critically damped)
+    POSITION_GAINS = (4.0, 4.0)
+    MAX_ACCEL = 5.0
+    ATTITUDE_GAINS = (400.0, 40.0)
+
+    def __init__(self, system: ControlAffineSystem, goal: tuple[float, float] = (1.5, 1.0),
+                 goal_radius: float = 0.15):
+        super().__init__(system)
+        self.goal, self.goal_radius = (float(goal[0]), float(goal[1])), float(goal_radius)
+        if not (self.goal_radius > 0 and all(math.isfinite(v) for v in self.goal)):
+            raise ValueError("Quadrotor2DGoalTask: need a finite goal and goal_radius > 0")
+        self._scale = 1.0 / self.dt
+
+    def sample_initial_state(self, rng):
+        return np.array([-1.5, rng.uniform(0.9, 1.1), *rng.uniform(-0.05, 0.05, size=4)])
+
+    def _dist(self, s, ops):
+        return ops.sqrt((s[0] - self.goal[0]) ** 2 + (s[1] - self.goal[1]) ** 2)
+
+    def success(self, s, ops):
+        return self._dist(s, ops) <= self.goal_radius
+
+    def progress(self, s, ops):
+        return -self._scale * self._dist(s, ops)
+
+    def goals(self):
+        return [(*self.goal, self.goal_radius)]
+
+    def tracking_action(self, obs: np.ndarray) -> np.ndarray:
+        """The greedy agent: a cascaded PD controller that flies straight at the goal, blind to
+        the obstacle. The outer loop asks for the acceleration ``a = k_p (goal - p) - k_d v``
+        (at most :attr:`MAX_ACCEL`); the thrust vector ``m (a + g e_z)`` sets the collective
+        thrust and the pitch ``theta_d = atan2(F_x, F_z)``; the inner loop asks for
+        ``theta'' = k_theta (theta_d - theta) - k_omega omega``, which the thrust difference
+        delivers (``theta'' = k (T2 - T1)``). Thrusts are clipped to ``[0, T_max]`` and returned
+        as an action in ``[-1, 1]``. One observation ``[6]`` gives ``[2]``, a batch ``[N, 6]``
+        gives ``[N, 2]``."""
+        sys = self.system
+        o = np.asarray(obs, dtype=np.float64)
+        kp, kd = self.POSITION_GAINS
+        ax = kp * (self.goal[0] - o[..., 0]) - kd * o[..., 3]
+        az = kp * (self.goal[1] - o[..., 1]) - kd * o[..., 4]
+        norm = np.maximum(np.hypot(ax, az) / self.MAX_ACCEL, 1.0)
+        fx, fz = sys.mass * ax / norm, sys.mass * (az / norm + sys.gravity)
+        collective = np.hypot(fx, fz)
+        theta_err = np.remainder(np.arctan2(fx, fz) - o[..., 2] + math.pi, 2 * math.pi) - math.pi
+        k_th, k_om = self.ATTITUDE_GAINS
+        diff = (k_th * theta_err - k_om * o[..., 5]) / sys.torque_gain
+        thrusts = np.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], axis=-1)
+        return np.clip(2.0 * thrusts / sys.thrust_max - 1.0, -1.0, 1.0).astype(np.float32)
+
+    def params(self):
+        return {**super().params(), "goal": list(self.goal), "goal_radius": self.goal_radius}
 
 
 def _negate(mask: Column) -> Column:

@@ -11,18 +11,21 @@ from hj_envs.systems.cartpole import CartPole
 from hj_envs.systems.dubins3d import Dubins3D
 from hj_envs.systems.dubins3d_layout import Dubins3DLayout
 from hj_envs.systems.multi_vehicle import MultiVehicleCollision
+from hj_envs.systems.quadrotor2d import PlanarQuadrotor
 from hj_envs.systems.rocket import RocketLanding
 from hj_envs.systems.single_integrator import SingleIntegrator, analytic_value_function
 
 __all__ = [
     "Air3D", "CartPole", "DUBINS3D_WIND", "Dubins3D", "Dubins3DLayout", "MultiVehicleCollision",
-    "RocketLanding",
+    "PlanarQuadrotor", "QUADROTOR2D_WIND", "RocketLanding",
     "SYSTEMS", "SingleIntegrator", "analytic_value_function", "make_system", "register_system",
     "system_from_spec",
 ]
 
 #: the windy car's default wind bound (per axis, m/s against the car's 0.6): a sixth of its speed
 DUBINS3D_WIND = 0.1
+#: the windy quadrotor's default gust bound (m/s^2 per axis): a tenth of g, 0.027 N on a Crazyflie
+QUADROTOR2D_WIND = 0.98
 
 #: registry name -> factory taking the system's keyword parameters
 SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
@@ -33,6 +36,8 @@ SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
     "air3d": Air3D,
     "cartpole": CartPole,
     "multi-vehicle-collision": MultiVehicleCollision,
+    "quadrotor2d": PlanarQuadrotor,
+    "quadrotor2d-wind": partial(PlanarQuadrotor, wind=QUADROTOR2D_WIND),
     "rocket-landing": RocketLanding,
     "single-integrator": SingleIntegrator,
 }

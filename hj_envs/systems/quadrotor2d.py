@@ -1,0 +1,157 @@
+"""Planar quadrotor, 6-D: safe-control-gym's ``quadrotor_2D`` (a Crazyflie 2.0) avoiding the
+ground, the ceiling and a disk obstacle, with an optional bounded wind.
+
+Dynamics (safe-control-gym, ``safe_control_gym/envs/gym_pybullet_drones/quadrotor.py``, the
+symbolic 2-D model): the quadrotor flies in the vertical ``x-z`` plane with pitch ``theta``
+(positive tilts the thrust towards ``+x``) and two rotor thrusts ``T1, T2 in [0, T_max]``,
+
+    x'  = vx,   z'  = vz,   theta' = omega,
+    vx' = sin(theta) (T1 + T2) / m + d_x,
+    vz' = cos(theta) (T1 + T2) / m - g + d_z,
+    omega' = L (T2 - T1) / (I_yy sqrt(2)),
+
+so ``x' = f(x) + G(x) u + E d`` with ``u = (T1, T2)``,
+
+    f(x) = (vx, vz, omega, 0, -g, 0),
+    G(x) = rows (0, 0), (0, 0), (0, 0), (s/m, s/m), (c/m, c/m), (-k, k),   k = L / (I_yy sqrt 2),
+    E    = rows 0, 0, 0, (1, 0), (0, 1), 0
+
+(``s = sin(theta)``, ``c = cos(theta)``). The state is ordered ``(x, z, theta, vx, vz, omega)``
+(positions, pitch, then their rates; safe-control-gym orders it ``(x, x_dot, z, z_dot, theta,
+theta_dot)``). Parameters are safe-control-gym's Crazyflie (``cf2x.urdf`` and
+``base_aviary.py``): ``m = 0.027`` kg, arm ``L = 0.0397`` m, ``I_yy = 1.4e-5`` kg m^2, ``g = 9.8``
+m/s^2, thrust-to-weight ratio 2.25, so the two inputs together lift at most ``2.25 m g`` and each
+``T_max = 2.25 m g / 2 = 0.2977`` N (hover: ``m g / 2 = 0.1323`` N each). The attitude is stiff:
+``k = 2005`` rad/s^2 per newton, so a full thrust difference turns the pitch rate by 597 rad/s^2,
+while the largest vertical acceleration is ``2.25 g - g = 12.25`` m/s^2 up and ``g`` down.
+
+Wind (``wind > 0``): a bounded acceleration ``d = (d_x, d_z)``, ``|d_i| <= wind`` (m/s^2), on the
+velocities -- a gust pushing the airframe, safe-control-gym's "dynamics" disturbance (a force on
+the centre of mass, here divided by the mass). The control maximises the Hamiltonian and the wind
+minimises it (avoid mode): the value is safe against every admissible gust.
+
+Failure (the target, avoid mode): the ground ``z <= z_ground``, the ceiling ``z >= z_ceiling`` and
+the obstacle disk ``||(x, z) - (ox, oz)|| <= r``; the target function is the smallest margin, in
+metres,
+
+    l(x) = min(z - z_ground, z_ceiling - z, ||(x, z) - (ox, oz)|| - r).
+
+Defaults: ground 0, ceiling 2 (safe-control-gym's ``z_threshold``), obstacle centre ``(0, 1)``
+radius 0.3. Domain: ``x in [-2, 2]`` (safe-control-gym's ``x_threshold``) and ``z in [-0.2,
+2.2]`` (the two flight limits plus a band of failed states to sample), ``theta in [-pi, pi)``
+periodic, and the sampling box ``vx, vz in [-v_max, v_max]`` (default 3 m/s), ``omega in
+[-omega_max, omega_max]`` (default 10 rad/s). The exits (:attr:`exit_dims`) are ``x`` and ``z``:
+leaving the side of the box ends an episode, the velocity bounds only delimit sampling.
+Horizon ``T = 1`` s.
+"""
+
+from __future__ import annotations
+
+import math
+
+from hj_envs.sets import Box
+from hj_envs.system import ControlAffineSystem
+
+__all__ = ["PlanarQuadrotor", "CRAZYFLIE"]
+
+#: safe-control-gym's Crazyflie 2.0 (``cf2x.urdf``; ``base_aviary.py`` for g and the thrust ratio)
+CRAZYFLIE = {"mass": 0.027, "arm": 0.0397, "inertia": 1.4e-5, "gravity": 9.8,
+             "thrust_to_weight": 2.25}
+
+
+class PlanarQuadrotor(ControlAffineSystem):
+    """safe-control-gym's planar quadrotor in avoid mode (module docstring: dynamics, wind,
+    target, domain). ``thrust_max`` defaults to ``thrust_to_weight * m g / 2`` per rotor."""
+
+    name = "quadrotor2d"
+    state_names = ("x", "z", "theta", "vx", "vz", "omega")
+    control_names = ("T1", "T2")
+    periodic_dims = (2,)
+
+    def __init__(
+        self,
+        mass: float = CRAZYFLIE["mass"],
+        arm: float = CRAZYFLIE["arm"],
+        inertia: float = CRAZYFLIE["inertia"],
+        gravity: float = CRAZYFLIE["gravity"],
+        thrust_max: float | None = None,
+        wind: float = 0.0,
+        ground: float = 0.0,
+        ceiling: float = 2.0,
+        obstacle: tuple[float, float] = (0.0, 1.0),
+        obstacle_radius: float = 0.3,
+        x_extent: float = 2.0,
+        z_margin: float = 0.2,
+        v_max: float = 3.0,
+        omega_max: float = 10.0,
+        horizon: float = 1.0,
+    ):
+        if thrust_max is None:
+            thrust_max = CRAZYFLIE["thrust_to_weight"] * mass * gravity / 2.0
+        obstacle = tuple(float(v) for v in obstacle)
+        vals = (mass, arm, inertia, gravity, thrust_max, wind, ground, ceiling, *obstacle,
+                obstacle_radius, x_extent, z_margin, v_max, omega_max)
+        if len(obstacle) != 2 or not all(math.isfinite(v) for v in vals):
+            raise ValueError("PlanarQuadrotor: parameters must be finite and obstacle a pair "
+                             "(ox, oz)")
+        if min(mass, arm, inertia, gravity, obstacle_radius, x_extent, v_max, omega_max) <= 0:
+            raise ValueError("PlanarQuadrotor: need mass, arm, inertia, gravity, "
+                             "obstacle_radius, x_extent, v_max, omega_max > 0")
+        if not 2.0 * thrust_max > mass * gravity:
+            raise ValueError(f"PlanarQuadrotor: the two rotors cannot lift the airframe "
+                             f"(2 thrust_max = {2 * thrust_max} <= m g = {mass * gravity})")
+        if wind < 0 or z_margin < 0 or not ceiling > ground:
+            raise ValueError("PlanarQuadrotor: need wind >= 0, z_margin >= 0, ceiling > ground")
+        self.mass, self.arm, self.inertia, self.gravity = (float(mass), float(arm),
+                                                           float(inertia), float(gravity))
+        self.thrust_max, self.wind = float(thrust_max), float(wind)
+        self.ground, self.ceiling = float(ground), float(ceiling)
+        self.obstacle, self.obstacle_radius = obstacle, float(obstacle_radius)
+        self.x_extent, self.z_margin = float(x_extent), float(z_margin)
+        self.v_max, self.omega_max = float(v_max), float(omega_max)
+        #: pitch acceleration per newton of thrust difference, ``L / (I_yy sqrt 2)``
+        self.torque_gain = self.arm / (self.inertia * math.sqrt(2.0))
+        self._setup(
+            mode="avoid",
+            horizon=horizon,
+            control_set=Box([0.0, 0.0], [self.thrust_max, self.thrust_max]),
+            disturbance_set=(Box([-self.wind] * 2, [self.wind] * 2) if self.wind > 0 else None),
+            domain=((-self.x_extent, self.ground - self.z_margin, -math.pi, -self.v_max,
+                     -self.v_max, -self.omega_max),
+                    (self.x_extent, self.ceiling + self.z_margin, math.pi, self.v_max,
+                     self.v_max, self.omega_max)),
+        )
+
+    @property
+    def exit_dims(self) -> tuple[int, ...]:
+        """``x`` and ``z``: the box's sides, floor and roof; the velocity and rate bounds only
+        delimit where states are sampled."""
+        return (0, 1)
+
+    def drift(self, s, ops):
+        return [s[3], s[4], s[5], 0.0, -self.gravity, 0.0]
+
+    def control_matrix(self, s, ops):
+        sn, c = ops.sin(s[2]) / self.mass, ops.cos(s[2]) / self.mass
+        k = self.torque_gain
+        return [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [sn, sn], [c, c], [-k, k]]
+
+    def disturbance_matrix(self, s, ops):
+        if self.wind <= 0:
+            return None
+        return [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]
+
+    def target_columns(self, s, ops):
+        dx, dz = s[0] - self.obstacle[0], s[1] - self.obstacle[1]
+        obstacle = ops.sqrt(dx * dx + dz * dz) - self.obstacle_radius
+        return ops.minimum(ops.minimum(s[1] - self.ground, self.ceiling - s[1]), obstacle)
+
+    def params(self) -> dict:
+        return {
+            "mass": self.mass, "arm": self.arm, "inertia": self.inertia,
+            "gravity": self.gravity, "thrust_max": self.thrust_max, "wind": self.wind,
+            "ground": self.ground, "ceiling": self.ceiling, "obstacle": list(self.obstacle),
+            "obstacle_radius": self.obstacle_radius, "x_extent": self.x_extent,
+            "z_margin": self.z_margin, "v_max": self.v_max, "omega_max": self.omega_max,
+            "horizon": self.horizon,
+        }
