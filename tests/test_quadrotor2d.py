@@ -29,27 +29,35 @@ def test_dynamics_are_safe_control_gyms_in_its_state_order():
         ours = rng.uniform(np.asarray(q.domain_low), np.asarray(q.domain_high))
         theirs = np.empty(6)
         theirs[perm] = ours
-        u = rng.uniform(0, q.thrust_max, size=2)
+        u = rng.uniform(q.thrust_min, q.thrust_max, size=2)
         want = scg_rhs(theirs, *u, CRAZYFLIE["mass"], CRAZYFLIE["gravity"], CRAZYFLIE["arm"],
                        CRAZYFLIE["inertia"])[perm]
         got = q.dynamics(torch.tensor(ours)[None], torch.tensor(u)[None])[0].numpy()
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
-def test_thrust_limits_hover_and_vertical_authority():
+def test_thrust_limits_hover_and_authority():
+    """Default thrusts: safe-control-gym's normalised RL action space, each rotor within 10% of
+    hover; the full motor range (thrust-to-weight 2.25) is a parameter away."""
     q = hj_envs.make_system("quadrotor2d")
     m, g = CRAZYFLIE["mass"], CRAZYFLIE["gravity"]
-    assert q.thrust_max == pytest.approx(2.25 * m * g / 2)
+    assert (q.thrust_min, q.thrust_max) == pytest.approx((0.9 * m * g / 2, 1.1 * m * g / 2))
     upright = torch.zeros(1, 6, dtype=torch.float64)
     upright[0, 1] = 1.0
     hover = q.dynamics(upright, torch.full((1, 2), m * g / 2, dtype=torch.float64))[0]
     assert hover.abs().max().item() < 1e-12  # the hover thrust balances gravity exactly
     full = q.dynamics(upright, torch.full((1, 2), q.thrust_max, dtype=torch.float64))[0]
-    assert full[4].item() == pytest.approx(1.25 * g)  # 2.25 g of thrust less g of weight
-    spin = q.dynamics(upright, torch.tensor([[0.0, q.thrust_max]], dtype=torch.float64))[0]
-    assert spin[5].item() == pytest.approx(0.0397 * q.thrust_max / (1.4e-5 * math.sqrt(2)))
+    assert full[4].item() == pytest.approx(0.1 * g)
+    spin = q.dynamics(upright, torch.tensor([[q.thrust_min, q.thrust_max]], dtype=torch.float64))[0]
+    assert spin[5].item() == pytest.approx(0.0397 * 0.2 * m * g / 2 / (1.4e-5 * math.sqrt(2)))
+    assert 52 < spin[5].item() < 54  # rad/s^2
+    motors = PlanarQuadrotor(thrust_min=0.0, thrust_max=2.25 * m * g / 2)
+    top = motors.dynamics(upright, torch.full((1, 2), motors.thrust_max, dtype=torch.float64))[0]
+    assert top[4].item() == pytest.approx(1.25 * g)
     with pytest.raises(ValueError, match="cannot lift"):
-        PlanarQuadrotor(thrust_max=0.1)
+        PlanarQuadrotor(thrust_min=0.0, thrust_max=0.1)
+    with pytest.raises(ValueError, match="thrust_min < thrust_max"):
+        PlanarQuadrotor(thrust_min=0.2, thrust_max=0.15)
 
 
 def test_failure_set_is_ground_ceiling_and_obstacle():
@@ -60,7 +68,7 @@ def test_failure_set_is_ground_ceiling_and_obstacle():
     x[:, :2] = pts
     want = [0.5, 0.1, -0.1, -0.1, -0.3, -0.1, 0.1, 0.05]
     torch.testing.assert_close(q.target(x), torch.tensor(want, dtype=torch.float64))
-    assert q.exit_dims == (0, 1) and q.periodic_dims == (2,)
+    assert q.exit_dims == (0, 1) and q.periodic_dims == ()
 
 
 def test_wind_hamiltonian_is_max_over_thrusts_of_min_over_gusts():
@@ -69,7 +77,8 @@ def test_wind_hamiltonian_is_max_over_thrusts_of_min_over_gusts():
     g = torch.Generator().manual_seed(4)
     x = w.sample_domain(32, g, dtype=torch.float64)
     p = torch.randn(32, 6, generator=g, dtype=torch.float64)
-    us = torch.tensor(list(itertools.product(np.linspace(0, w.thrust_max, 41), repeat=2)))
+    us = torch.tensor(list(itertools.product(np.linspace(w.thrust_min, w.thrust_max, 41),
+                                             repeat=2)))
     ds = torch.tensor(list(itertools.product(np.linspace(-w.wind, w.wind, 11), repeat=2)))
     brute = torch.empty(32, dtype=torch.float64)
     for i in range(32):
@@ -114,7 +123,7 @@ def test_greedy_agent_hits_the_obstacle_and_reaches_the_goal_without_it():
     goal once the obstacle stands aside (so it is a competent controller, not a crashing one)."""
     hit = _greedy_episodes({}, range(10))
     assert all(i["failure"] and not i["success"] for i in hit)
-    clear = _greedy_episodes({"obstacle": (0.0, 1.6)}, range(10))
+    clear = _greedy_episodes({"obstacle": (0.0, 1.7)}, range(10))
     assert all(i["success"] and not i["failure"] for i in clear)
 
 

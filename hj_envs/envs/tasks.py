@@ -445,11 +445,13 @@ class Quadrotor2DGoalTask(Task):
     dt = 1.0 / 60.0
     max_episode_steps = 300
 
-    #: gains of :meth:`tracking_action`: position (1/s^2, 1/s), the acceleration it asks for at
-    #: most (m/s^2), attitude (1/s^2, 1/s; natural frequency 20 rad/s, critically damped)
-    POSITION_GAINS = (4.0, 4.0)
-    MAX_ACCEL = 5.0
-    ATTITUDE_GAINS = (400.0, 40.0)
+    #: gains of :meth:`tracking_action`: position (1/s^2, 1/s), the horizontal and vertical
+    #: accelerations it asks for at most (m/s^2; the default rotors, within 10% of hover, hold
+    #: the altitude up to a 0.43 rad tilt and lift at 0.98 m/s^2), attitude (1/s^2, 1/s; natural
+    #: frequency 10 rad/s, critically damped)
+    POSITION_GAINS = (2.0, 2.5)
+    MAX_ACCEL = (2.0, 0.8)
+    ATTITUDE_GAINS = (100.0, 20.0)
 
     def __init__(self, system: ControlAffineSystem, goal: tuple[float, float] = (1.5, 1.0),
                  goal_radius: float = 0.15):
@@ -477,25 +479,26 @@ class Quadrotor2DGoalTask(Task):
     def tracking_action(self, obs: np.ndarray) -> np.ndarray:
         """The greedy agent: a cascaded PD controller that flies straight at the goal, blind to
         the obstacle. The outer loop asks for the acceleration ``a = k_p (goal - p) - k_d v``
-        (at most :attr:`MAX_ACCEL`); the thrust vector ``m (a + g e_z)`` sets the collective
+        (each component clipped to :attr:`MAX_ACCEL`); the thrust vector ``m (a + g e_z)`` sets the collective
         thrust and the pitch ``theta_d = atan2(F_x, F_z)``; the inner loop asks for
         ``theta'' = k_theta (theta_d - theta) - k_omega omega``, which the thrust difference
-        delivers (``theta'' = k (T2 - T1)``). Thrusts are clipped to ``[0, T_max]`` and returned
-        as an action in ``[-1, 1]``. One observation ``[6]`` gives ``[2]``, a batch ``[N, 6]``
+        delivers (``theta'' = k (T2 - T1)``). Thrusts are clipped to ``[T_min, T_max]`` and
+        returned as an action in ``[-1, 1]``. One observation ``[6]`` gives ``[2]``, a batch ``[N, 6]``
         gives ``[N, 2]``."""
         sys = self.system
         o = np.asarray(obs, dtype=np.float64)
         kp, kd = self.POSITION_GAINS
-        ax = kp * (self.goal[0] - o[..., 0]) - kd * o[..., 3]
-        az = kp * (self.goal[1] - o[..., 1]) - kd * o[..., 4]
-        norm = np.maximum(np.hypot(ax, az) / self.MAX_ACCEL, 1.0)
-        fx, fz = sys.mass * ax / norm, sys.mass * (az / norm + sys.gravity)
+        ax_max, az_max = self.MAX_ACCEL
+        ax = np.clip(kp * (self.goal[0] - o[..., 0]) - kd * o[..., 3], -ax_max, ax_max)
+        az = np.clip(kp * (self.goal[1] - o[..., 1]) - kd * o[..., 4], -az_max, az_max)
+        fx, fz = sys.mass * ax, sys.mass * (az + sys.gravity)
         collective = np.hypot(fx, fz)
         theta_err = np.remainder(np.arctan2(fx, fz) - o[..., 2] + math.pi, 2 * math.pi) - math.pi
         k_th, k_om = self.ATTITUDE_GAINS
         diff = (k_th * theta_err - k_om * o[..., 5]) / sys.torque_gain
         thrusts = np.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], axis=-1)
-        return np.clip(2.0 * thrusts / sys.thrust_max - 1.0, -1.0, 1.0).astype(np.float32)
+        lo, hi = sys.thrust_min, sys.thrust_max
+        return np.clip(2.0 * (thrusts - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
 
     def params(self):
         return {**super().params(), "goal": list(self.goal), "goal_radius": self.goal_radius}

@@ -24,8 +24,9 @@ __all__ = [
 
 #: the windy car's default wind bound (per axis, m/s against the car's 0.6): a sixth of its speed
 DUBINS3D_WIND = 0.1
-#: the windy quadrotor's default gust bound (m/s^2 per axis): a tenth of g, 0.027 N on a Crazyflie
-QUADROTOR2D_WIND = 0.98
+#: the windy quadrotor's default gust bound (m/s^2 per axis): 0.3, under a third of the 0.98 m/s^2 of
+#: vertical authority that thrusts within 10% of hover leave
+QUADROTOR2D_WIND = 0.3
 
 #: registry name -> factory taking the system's keyword parameters
 SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {

@@ -3,7 +3,7 @@ ground, the ceiling and a disk obstacle, with an optional bounded wind.
 
 Dynamics (safe-control-gym, ``safe_control_gym/envs/gym_pybullet_drones/quadrotor.py``, the
 symbolic 2-D model): the quadrotor flies in the vertical ``x-z`` plane with pitch ``theta``
-(positive tilts the thrust towards ``+x``) and two rotor thrusts ``T1, T2 in [0, T_max]``,
+(positive tilts the thrust towards ``+x``) and two rotor thrusts ``T1, T2 in [T_min, T_max]``,
 
     x'  = vx,   z'  = vz,   theta' = omega,
     vx' = sin(theta) (T1 + T2) / m + d_x,
@@ -20,10 +20,18 @@ so ``x' = f(x) + G(x) u + E d`` with ``u = (T1, T2)``,
 (positions, pitch, then their rates; safe-control-gym orders it ``(x, x_dot, z, z_dot, theta,
 theta_dot)``). Parameters are safe-control-gym's Crazyflie (``cf2x.urdf`` and
 ``base_aviary.py``): ``m = 0.027`` kg, arm ``L = 0.0397`` m, ``I_yy = 1.4e-5`` kg m^2, ``g = 9.8``
-m/s^2, thrust-to-weight ratio 2.25, so the two inputs together lift at most ``2.25 m g`` and each
-``T_max = 2.25 m g / 2 = 0.2977`` N (hover: ``m g / 2 = 0.1323`` N each). The attitude is stiff:
-``k = 2005`` rad/s^2 per newton, so a full thrust difference turns the pitch rate by 597 rad/s^2,
-while the largest vertical acceleration is ``2.25 g - g = 12.25`` m/s^2 up and ``g`` down.
+m/s^2, so ``k = 2005`` rad/s^2 per newton of thrust difference.
+
+Thrust range. The default is safe-control-gym's normalised RL action space
+(``normalized_rl_action_space=True``): ``T_i = (1 + 0.1 a_i) m g / 2`` for ``a_i in [-1, 1]``,
+i.e. each rotor within 10% of hover, ``T_i in [0.1191, 0.1455]`` N. The pitch authority is then
+``k * 0.2 * m g / 2 = 53`` rad/s^2 (the rocket's is 75) and the vertical one ``+-0.98`` m/s^2
+upright. The motors' full range, ``thrust_min = 0`` and ``thrust_max = 2.25 m g / 2 = 0.2977``
+N (thrust-to-weight 2.25), is a parameter away, but it gives 597 rad/s^2 of pitch authority:
+the Hamiltonian carries ``597 |dV/domega|``, the training drives ``dV/domega`` to noise, and
+the value's bang-bang policy spins the airframe. A 6-D tube-form network trained on that range
+(8,000 steps, the cpu preset) failed 2,428 of 2,463 pilot rollouts from its learned safe set,
+its pitch rate running out to 30 rad/s within 0.3 s.
 
 Wind (``wind > 0``): a bounded acceleration ``d = (d_x, d_z)``, ``|d_i| <= wind`` (m/s^2), on the
 velocities -- a gust pushing the airframe, safe-control-gym's "dynamics" disturbance (a force on
@@ -38,11 +46,12 @@ metres,
 
 Defaults: ground 0, ceiling 2 (safe-control-gym's ``z_threshold``), obstacle centre ``(0, 1)``
 radius 0.3. Domain: ``x in [-2, 2]`` (safe-control-gym's ``x_threshold``) and ``z in [-0.2,
-2.2]`` (the two flight limits plus a band of failed states to sample), ``theta in [-pi, pi)``
-periodic, and the sampling box ``vx, vz in [-v_max, v_max]`` (default 3 m/s), ``omega in
-[-omega_max, omega_max]`` (default 10 rad/s). The exits (:attr:`exit_dims`) are ``x`` and ``z``:
-leaving the side of the box ends an episode, the velocity bounds only delimit sampling.
-Horizon ``T = 1`` s.
+2.2]`` (the two flight limits plus a band of failed states to sample), and the sampling box
+``theta in [-theta_max, theta_max]`` (default pi/2: beyond it a rotor pair within 10% of hover
+cannot hold the altitude, let alone recover it), ``vx, vz in [-v_max, v_max]`` (default 2
+m/s) and ``omega in [-omega_max, omega_max]`` (default 6 rad/s). The exits (:attr:`exit_dims`)
+are ``x`` and ``z``: leaving the side of the room ends an episode, the other bounds only delimit
+where states are sampled and trained. Horizon ``T = 1`` s.
 """
 
 from __future__ import annotations
@@ -52,21 +61,23 @@ import math
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["PlanarQuadrotor", "CRAZYFLIE"]
+__all__ = ["CRAZYFLIE", "NORMALIZED_RANGE", "PlanarQuadrotor"]
 
 #: safe-control-gym's Crazyflie 2.0 (``cf2x.urdf``; ``base_aviary.py`` for g and the thrust ratio)
 CRAZYFLIE = {"mass": 0.027, "arm": 0.0397, "inertia": 1.4e-5, "gravity": 9.8,
              "thrust_to_weight": 2.25}
+#: safe-control-gym's normalised RL action space: each rotor within this fraction of hover
+NORMALIZED_RANGE = 0.1
 
 
 class PlanarQuadrotor(ControlAffineSystem):
     """safe-control-gym's planar quadrotor in avoid mode (module docstring: dynamics, wind,
-    target, domain). ``thrust_max`` defaults to ``thrust_to_weight * m g / 2`` per rotor."""
+    target, domain). The thrusts default to within 10% of hover (safe-control-gym's normalised
+    RL action space); ``thrust_min=0, thrust_max=2.25 m g / 2`` is the motors' full range."""
 
     name = "quadrotor2d"
     state_names = ("x", "z", "theta", "vx", "vz", "omega")
     control_names = ("T1", "T2")
-    periodic_dims = (2,)
 
     def __init__(
         self,
@@ -74,6 +85,7 @@ class PlanarQuadrotor(ControlAffineSystem):
         arm: float = CRAZYFLIE["arm"],
         inertia: float = CRAZYFLIE["inertia"],
         gravity: float = CRAZYFLIE["gravity"],
+        thrust_min: float | None = None,
         thrust_max: float | None = None,
         wind: float = 0.0,
         ground: float = 0.0,
@@ -82,21 +94,27 @@ class PlanarQuadrotor(ControlAffineSystem):
         obstacle_radius: float = 0.3,
         x_extent: float = 2.0,
         z_margin: float = 0.2,
-        v_max: float = 3.0,
-        omega_max: float = 10.0,
+        theta_max: float = math.pi / 2,
+        v_max: float = 2.0,
+        omega_max: float = 6.0,
         horizon: float = 1.0,
     ):
-        if thrust_max is None:
-            thrust_max = CRAZYFLIE["thrust_to_weight"] * mass * gravity / 2.0
+        hover = mass * gravity / 2.0
+        thrust_min = (1.0 - NORMALIZED_RANGE) * hover if thrust_min is None else thrust_min
+        thrust_max = (1.0 + NORMALIZED_RANGE) * hover if thrust_max is None else thrust_max
         obstacle = tuple(float(v) for v in obstacle)
-        vals = (mass, arm, inertia, gravity, thrust_max, wind, ground, ceiling, *obstacle,
-                obstacle_radius, x_extent, z_margin, v_max, omega_max)
+        vals = (mass, arm, inertia, gravity, thrust_min, thrust_max, wind, ground, ceiling,
+                *obstacle, obstacle_radius, x_extent, z_margin, theta_max, v_max, omega_max)
         if len(obstacle) != 2 or not all(math.isfinite(v) for v in vals):
             raise ValueError("PlanarQuadrotor: parameters must be finite and obstacle a pair "
                              "(ox, oz)")
-        if min(mass, arm, inertia, gravity, obstacle_radius, x_extent, v_max, omega_max) <= 0:
+        if min(mass, arm, inertia, gravity, obstacle_radius, x_extent, v_max, omega_max,
+               theta_max) <= 0:
             raise ValueError("PlanarQuadrotor: need mass, arm, inertia, gravity, "
-                             "obstacle_radius, x_extent, v_max, omega_max > 0")
+                             "obstacle_radius, x_extent, theta_max, v_max, omega_max > 0")
+        if not 0.0 <= thrust_min < thrust_max:
+            raise ValueError(f"PlanarQuadrotor: need 0 <= thrust_min < thrust_max, got "
+                             f"[{thrust_min}, {thrust_max}]")
         if not 2.0 * thrust_max > mass * gravity:
             raise ValueError(f"PlanarQuadrotor: the two rotors cannot lift the airframe "
                              f"(2 thrust_max = {2 * thrust_max} <= m g = {mass * gravity})")
@@ -104,7 +122,8 @@ class PlanarQuadrotor(ControlAffineSystem):
             raise ValueError("PlanarQuadrotor: need wind >= 0, z_margin >= 0, ceiling > ground")
         self.mass, self.arm, self.inertia, self.gravity = (float(mass), float(arm),
                                                            float(inertia), float(gravity))
-        self.thrust_max, self.wind = float(thrust_max), float(wind)
+        self.thrust_min, self.thrust_max = float(thrust_min), float(thrust_max)
+        self.wind, self.theta_max = float(wind), float(theta_max)
         self.ground, self.ceiling = float(ground), float(ceiling)
         self.obstacle, self.obstacle_radius = obstacle, float(obstacle_radius)
         self.x_extent, self.z_margin = float(x_extent), float(z_margin)
@@ -114,18 +133,18 @@ class PlanarQuadrotor(ControlAffineSystem):
         self._setup(
             mode="avoid",
             horizon=horizon,
-            control_set=Box([0.0, 0.0], [self.thrust_max, self.thrust_max]),
+            control_set=Box([self.thrust_min] * 2, [self.thrust_max] * 2),
             disturbance_set=(Box([-self.wind] * 2, [self.wind] * 2) if self.wind > 0 else None),
-            domain=((-self.x_extent, self.ground - self.z_margin, -math.pi, -self.v_max,
+            domain=((-self.x_extent, self.ground - self.z_margin, -self.theta_max, -self.v_max,
                      -self.v_max, -self.omega_max),
-                    (self.x_extent, self.ceiling + self.z_margin, math.pi, self.v_max,
+                    (self.x_extent, self.ceiling + self.z_margin, self.theta_max, self.v_max,
                      self.v_max, self.omega_max)),
         )
 
     @property
     def exit_dims(self) -> tuple[int, ...]:
-        """``x`` and ``z``: the box's sides, floor and roof; the velocity and rate bounds only
-        delimit where states are sampled."""
+        """``x`` and ``z``: the room's sides, floor and roof; the pitch, velocity and rate bounds
+        only delimit where states are sampled."""
         return (0, 1)
 
     def drift(self, s, ops):
@@ -149,9 +168,11 @@ class PlanarQuadrotor(ControlAffineSystem):
     def params(self) -> dict:
         return {
             "mass": self.mass, "arm": self.arm, "inertia": self.inertia,
-            "gravity": self.gravity, "thrust_max": self.thrust_max, "wind": self.wind,
+            "gravity": self.gravity, "thrust_min": self.thrust_min,
+            "thrust_max": self.thrust_max, "wind": self.wind,
             "ground": self.ground, "ceiling": self.ceiling, "obstacle": list(self.obstacle),
             "obstacle_radius": self.obstacle_radius, "x_extent": self.x_extent,
-            "z_margin": self.z_margin, "v_max": self.v_max, "omega_max": self.omega_max,
+            "z_margin": self.z_margin, "theta_max": self.theta_max, "v_max": self.v_max,
+            "omega_max": self.omega_max,
             "horizon": self.horizon,
         }

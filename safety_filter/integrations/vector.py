@@ -200,9 +200,14 @@ def vector_pursuit_policy(vector_env: gym.vector.VectorEnv, gain: float = 3.0):
     """The demo's greedy agent (:func:`safety_filter.evaluation.demo.pursuit_policy`) on a batch:
     ``obs [N, n] -> actions [N, m]`` (float32), ``a = clip(gain * wrap(atan2(gy - y, gx - x) -
     theta), -1, 1)`` for each Dubins car, computed in float64. On Air3D the evader steers at its
-    waypoint (``obs[:, 3:5]``, in the evader's frame) and ignores the pursuer. ``ValueError``
-    where the env has no such agent (another system, or a task without one goal per car)."""
+    waypoint (``obs[:, 3:5]``, in the evader's frame) and ignores the pursuer. A task with its own
+    greedy agent (``task.tracking_action``: the cart-pole's set-point tracker, the quadrotor's
+    PD controller) gives that one. ``ValueError`` where the env has no such agent (another
+    system, or a task without one goal per car)."""
     base = vector_env.unwrapped
+    tracking = getattr(base.task, "tracking_action", None)
+    if tracking is not None:
+        return tracking
     if base.system.name == "air3d":
         def evade(obs: np.ndarray) -> np.ndarray:
             o = np.asarray(obs, dtype=np.float64)
