@@ -69,6 +69,7 @@ nav:
   - Verification and certificates: verification.md
   - Games and disturbances: games.md
   - Randomised layouts: layouts.md
+  - Cart-pole and planar quadrotor: classics.md
   - Training and refinement: training.md
   - Adding a system: adding-a-system.md
   - Command line: cli.md
