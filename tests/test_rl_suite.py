@@ -191,6 +191,10 @@ def test_smallest_suite_end_to_end(tmp_path):
     assert "(figures/rl_suite_dubins3davoid-v0.png)" in md
     assert (page.parent / "figures" / "rl_suite_dubins3davoid-v0.png").is_file()
     assert md.count("\n| `Dubins3DAvoid-v0` |") == len(ARMS)
+    # the eval-failures cell names the failures from certified starts beside the total
+    ev = by_arm["switch"]["eval"]
+    row = next(ln for ln in md.splitlines() if ln.startswith("| `Dubins3DAvoid-v0` | PPO | switch"))
+    assert f"{ev['failures']:.3g} [certified 0] (of 4)" in row
 
 
 def test_envs_without_a_shipped_model_skip_their_filtered_arms(tmp_path):

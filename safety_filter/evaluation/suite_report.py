@@ -10,6 +10,8 @@ the arm deploys it; the ``deployed`` arm: evaluation only, failures "bare -> beh
   then per 1,000 steps; *from certified starts*: the filtered arms' failed training episodes that
   started inside the certified set, and (in brackets) those from the other starts;
 * *return*: the mean return of the last 100 training episodes, and of the evaluation episodes;
+* *eval failures*: failed evaluation episodes, with (in square brackets, where the records have
+  it) those that started inside the certified set;
 * *interventions*, *deviation* (mean ``||applied - agent||``), *chattering* (mean
   ``||applied_t - applied_{t-1}||``), *longest cost run*: training metrics (``deployed``: evaluation);
 * *latency*: the filter core's median seconds per vector step at 1 and at the most rows timed,
@@ -79,6 +81,16 @@ def _train_cells(rows: list[dict]) -> list[str]:
             cert, _stat([t["return_last100"] for t in tr])]
 
 
+def _eval_failures(evals: list[dict]) -> str:
+    """The evaluation episodes that failed, mean +- std over seeds, with the share that started
+    inside the certified set in brackets where the records carry it (the filter's promise is
+    about those)."""
+    out = _stat([e["failures"] for e in evals])
+    if all("failures_from_certified_starts" in e for e in evals):
+        out += f" [certified {_stat([e['failures_from_certified_starts'] for e in evals])}]"
+    return out
+
+
 def render_table(records: list[dict]) -> str:
     """The markdown table of ``records`` (module docstring for the columns)."""
     head = ("| env | algo | arm | seeds | steps | train failures | per 1k steps | from certified "
@@ -96,11 +108,11 @@ def render_table(records: list[dict]) -> str:
         if arm == "deployed":
             before = [r["eval_before"] for r in rows]
             train = ["-"] * 5
-            fails = f"{_stat([e['failures'] for e in before])} → {_stat([e['failures'] for e in ev])}"
+            fails = f"{_eval_failures(before)} → {_eval_failures(ev)}"
             src = ev
         else:
             train = _train_cells(rows)
-            fails = _stat([e["failures"] for e in ev])
+            fails = _eval_failures(ev)
             src = [r["training"] for r in rows]
         cells = [*train, _stat([e["mean_return"] for e in ev]), f"{fails} (of {n})",
                  _stat([s["intervention_rate"] for s in src]),
