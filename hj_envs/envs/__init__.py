@@ -1,14 +1,13 @@
 """Gymnasium envs for reachability systems."""
 
+from hj_envs.envs.classic_tasks import CartPoleTrackTask, Quadrotor2DGoalTask
 from hj_envs.envs.core import ReachabilityEnv
 from hj_envs.envs.presets import ENV_DEFAULTS, ENV_PRESETS, build_preset
 from hj_envs.envs.tasks import (
     Air3DEvadeTask,
-    CartPoleTrackTask,
     Dubins3DGoalTask,
     Dubins3DLayoutGoalTask,
     MultiVehicleSwapTask,
-    Quadrotor2DGoalTask,
     TargetReachTask,
     Task,
 )

@@ -5,13 +5,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from hj_envs.envs.classic_tasks import CartPoleTrackTask, Quadrotor2DGoalTask
 from hj_envs.envs.tasks import (
     Air3DEvadeTask,
-    CartPoleTrackTask,
     Dubins3DGoalTask,
     Dubins3DLayoutGoalTask,
     MultiVehicleSwapTask,
-    Quadrotor2DGoalTask,
     TargetReachTask,
     Task,
 )
