@@ -228,3 +228,18 @@ def _best_vector_rate() -> float:
         venv.step(a)
         best = min(best, time.perf_counter() - t0)
     return 4096 / best
+
+
+def test_control_to_action_inverts_action_to_control_on_the_box():
+    """``control_to_action`` is ``action_to_control``'s inverse on a box control set, and a
+    control past the box saturates at the action bounds."""
+    from hj_envs.envs.core import action_to_control, control_to_action
+
+    system = hj_envs.make_system("quadrotor2d")
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-1, 1, size=(64, 2)).astype(np.float32)
+    u = action_to_control(system, a)
+    np.testing.assert_allclose(control_to_action(system, u), a, atol=1e-6)
+    lo, hi = system.control_set.bounds
+    np.testing.assert_array_equal(control_to_action(system, [lo[0] - 1, hi[1] + 1]), [-1, 1])
+    assert control_to_action(system, u[0]).shape == (2,)

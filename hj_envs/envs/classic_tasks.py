@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from hj_envs.envs.actions import control_to_action
 from hj_envs.envs.tasks import GoalDiskTask, Task
 from hj_envs.system import ControlAffineSystem
 
@@ -100,8 +101,7 @@ class CartPoleTrackTask(Task):
         err = o[..., :4].copy()
         err[..., 0] -= o[..., 4]
         force = -(err @ np.asarray(self.TRACKING_GAIN))
-        fmax = float(self.system.control_set.bounds[1][0])
-        return np.clip(force / fmax, -1.0, 1.0)[..., None].astype(np.float32)
+        return control_to_action(self.system, force[..., None])
 
     def params(self):
         return {**super().params(), "amplitude": self.amplitude, "period": self.period,
@@ -160,5 +160,4 @@ class Quadrotor2DGoalTask(GoalDiskTask):
         k_th, k_om = self.ATTITUDE_GAINS
         diff = (k_th * theta_err - k_om * o[..., 5]) / sys.torque_gain
         thrusts = np.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], axis=-1)
-        lo, hi = sys.thrust_min, sys.thrust_max
-        return np.clip(2.0 * (thrusts - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
+        return control_to_action(sys, thrusts)

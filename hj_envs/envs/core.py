@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from hj_envs.envs.actions import action_to_control, control_to_action
 from hj_envs.envs.disturbances import RANDOM_PERIOD, SEED_TAG, make_disturbance
 from hj_envs.envs.presets import build_preset
 from hj_envs.envs.tasks import Task
@@ -15,7 +16,8 @@ from hj_envs.integrators import INTEGRATORS
 from hj_envs.ops import FloatOps
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["ReachabilityEnv", "action_to_control", "observation_space_for", "with_layout"]
+__all__ = ["ReachabilityEnv", "action_to_control", "control_to_action", "observation_space_for",
+           "with_layout"]
 
 #: observation bounds of the exit dimensions are the domain widened by this fraction of its width
 #: on each side (an episode ends as soon as the state leaves them, so observations stay inside)
@@ -62,15 +64,6 @@ def with_layout(system: ControlAffineSystem, x: np.ndarray, layout: dict) -> np.
     for i, v in system.check_fixed(layout).items():
         x[i] = v
     return x
-
-
-def action_to_control(system: ControlAffineSystem, action: np.ndarray) -> np.ndarray:
-    """Map actions in ``[-1, 1]^m`` affinely onto the control set's bounding box (then project onto
-    the set, for non-box sets). Works on ``[m]`` and ``[N, m]``."""
-    lo, hi = (np.asarray(b) for b in system.control_set.bounds)
-    a = np.clip(action, -1.0, 1.0)
-    u = lo + 0.5 * (a + 1.0) * (hi - lo)
-    return system.control_set.project(u)
 
 
 class ReachabilityEnv(gym.Env):

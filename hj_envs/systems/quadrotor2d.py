@@ -156,9 +156,8 @@ class PlanarQuadrotor(ControlAffineSystem):
         return [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [sn, sn], [c, c], [-k, k]]
 
     def disturbance_matrix(self, s, ops):
-        if self.wind <= 0:
-            return None
-        return [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]
+        rows = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]
+        return rows if self.wind > 0 else None
 
     def target_columns(self, s, ops):
         dx, dz = s[0] - self.obstacle[0], s[1] - self.obstacle[1]
