@@ -100,7 +100,7 @@ def baseline_rollout(vf, x0: torch.Tensor, dt: float):
         xg = x.detach().requires_grad_(True)
         v = vf.value(xg, tau)
         (g,) = torch.autograd.grad(v.sum(), xg)
-        u = system.optimal_control(x, g.detach())
+        u = system.policy_control(x, v.detach(), g.detach())
         x = step_tensor(system, x.detach(), u, dt, "euler")
         traj.append(x)
     stored = torch.stack(traj)  # [K+1, B, n]

@@ -329,8 +329,8 @@ def policy_rollout(
     tau = T
     for _ in range(steps):
         h = min(dt, tau)
-        _, grad = vf.value_and_gradient(x, tau)
-        u = system.optimal_control(x, grad)
+        value, grad = vf.value_and_gradient(x, tau)
+        u = system.policy_control(x, value, grad)
         d = system.optimal_disturbance(x, grad)  # the worst case, as in verification rollouts
         x = step_tensor(system, x, u, h, method, d)
         J = torch.minimum(J, system.target(x))

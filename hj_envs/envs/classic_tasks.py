@@ -17,6 +17,7 @@ import numpy as np
 from hj_envs.envs.actions import control_to_action
 from hj_envs.envs.tasks import GoalDiskTask, Task
 from hj_envs.system import ControlAffineSystem
+from hj_envs.systems.cartpole import LQR_GAIN
 
 __all__ = ["CartPoleTrackTask", "Quadrotor2DGoalTask"]
 
@@ -52,7 +53,7 @@ class CartPoleTrackTask(Task):
     #: state feedback of :meth:`tracking_action` (N per m, m/s, rad, rad/s): the LQR gain of the
     #: default cart-pole linearised upright, ``Q = diag(10, 1, 100, 1)``, ``R = 0.1``
     #: (``scipy.linalg.solve_continuous_are``); closed-loop poles -6.40 +- 3.25i, -1.34 +- 0.99i
-    TRACKING_GAIN = (-10.0, -12.138, -78.073, -18.677)
+    TRACKING_GAIN = LQR_GAIN
 
     def __init__(self, system: ControlAffineSystem, amplitude: float = 2.2, period: float = 5.0,
                  tracking_scale: float = 1.0):

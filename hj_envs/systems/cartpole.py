@@ -86,10 +86,16 @@ import math
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["CartPole", "THETA_THRESHOLD"]
+__all__ = ["CartPole", "LQR_GAIN", "NOMINAL_LEVEL", "NOMINAL_RATE", "THETA_THRESHOLD"]
 
 #: Gymnasium's pole-angle failure threshold, 12 degrees in radians (``12 * 2 * pi / 360``)
 THETA_THRESHOLD = 12 * 2 * math.pi / 360
+#: the stabiliser's gain ``K`` on ``(x, x_dot, theta, theta_dot)``: ``F = -K x``, saturated at
+#: ``+-force_max`` (an LQR of the upright linearisation with Gymnasium's parameters)
+LQR_GAIN = (-10.0, -12.138, -78.073, -18.677)
+#: the defaults of :attr:`~CartPole.nominal_level` and :attr:`~CartPole.nominal_rate`: the value
+#: policy is the LQR above the level while it passes the gate (:mod:`hj_envs.policy`)
+NOMINAL_LEVEL, NOMINAL_RATE = 0.05, 50.0
 
 
 class CartPole(ControlAffineSystem):
@@ -115,6 +121,8 @@ class CartPole(ControlAffineSystem):
         theta_extent: float = 0.3,
         x_dot_max: float = 7.0,
         theta_dot_max: float = 5.0,
+        nominal_level: float | None = NOMINAL_LEVEL,
+        nominal_rate: float | None = NOMINAL_RATE,
     ):
         vals = (gravity, cart_mass, pole_mass, half_length, force_max, x_threshold,
                 theta_threshold, x_extent, theta_extent, x_dot_max, theta_dot_max)
@@ -127,6 +135,15 @@ class CartPole(ControlAffineSystem):
                              "< theta_extent < pi / 2 (the domain must hold failed states)")
         if x_dot_max <= 0 or theta_dot_max <= 0:
             raise ValueError("CartPole: need x_dot_max, theta_dot_max > 0")
+        if nominal_level is not None and not (math.isfinite(nominal_level)
+                                              and 0 <= nominal_level < 1):
+            raise ValueError(f"CartPole: nominal_level must be None or in [0, 1) (l <= 1), got "
+                             f"{nominal_level!r}")
+        if nominal_rate is not None and not (math.isfinite(nominal_rate) and nominal_rate > 0):
+            raise ValueError(f"CartPole: nominal_rate must be None or finite and > 0, got "
+                             f"{nominal_rate!r}")
+        self.nominal_level = None if nominal_level is None else float(nominal_level)
+        self.nominal_rate = None if nominal_rate is None else float(nominal_rate)
         self.gravity, self.cart_mass, self.pole_mass = float(gravity), float(cart_mass), \
             float(pole_mass)
         self.half_length, self.force_max = float(half_length), float(force_max)
@@ -165,6 +182,12 @@ class CartPole(ControlAffineSystem):
         delta = self._delta(c)
         return [[0.0], [4.0 / delta], [0.0], [-3.0 * c / (self.half_length * delta)]]
 
+    def nominal_control(self, x):
+        """The LQR stabiliser ``F = clip(-K x, -force_max, force_max)`` (:data:`LQR_GAIN`),
+        ``[B, 4] -> [B, 1]``: it balances the pole and brings the cart back to the centre."""
+        k = x.new_tensor(LQR_GAIN)
+        return (-(x @ k)).clamp(-self.force_max, self.force_max)[..., None]
+
     def target_columns(self, s, ops):
         return ops.minimum(1.0 - ops.abs(s[0]) / self.x_threshold,
                            1.0 - ops.abs(s[2]) / self.theta_threshold)
@@ -176,5 +199,6 @@ class CartPole(ControlAffineSystem):
             "x_threshold": self.x_threshold, "theta_threshold": self.theta_threshold,
             "horizon": self.horizon, "x_extent": self.x_extent,
             "theta_extent": self.theta_extent, "x_dot_max": self.x_dot_max,
-            "theta_dot_max": self.theta_dot_max,
+            "theta_dot_max": self.theta_dot_max, "nominal_level": self.nominal_level,
+            "nominal_rate": self.nominal_rate,
         }

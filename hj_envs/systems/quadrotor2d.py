@@ -58,16 +58,25 @@ from __future__ import annotations
 
 import math
 
+import torch
+
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["CRAZYFLIE", "NORMALIZED_RANGE", "PlanarQuadrotor"]
+__all__ = ["CRAZYFLIE", "HOVER_GAINS", "NOMINAL_LEVEL", "NOMINAL_RATE", "NORMALIZED_RANGE", "PlanarQuadrotor"]
 
 #: safe-control-gym's Crazyflie 2.0 (``cf2x.urdf``; ``base_aviary.py`` for g and the thrust ratio)
 CRAZYFLIE = {"mass": 0.027, "arm": 0.0397, "inertia": 1.4e-5, "gravity": 9.8,
              "thrust_to_weight": 2.25}
 #: safe-control-gym's normalised RL action space: each rotor within this fraction of hover
 NORMALIZED_RANGE = 0.1
+#: the hover stabiliser's gains (:meth:`PlanarQuadrotor.nominal_control`): velocity damping
+#: ``k_v`` (1/s), the accelerations it asks for at most (m/s^2, horizontal and vertical), and the
+#: attitude loop ``(k_theta, k_omega)`` (1/s^2, 1/s: 10 rad/s, critically damped)
+HOVER_GAINS = {"k_v": 2.5, "max_accel": (2.0, 0.8), "attitude": (100.0, 20.0)}
+#: the defaults of :attr:`~PlanarQuadrotor.nominal_level` (metres of margin) and
+#: :attr:`~PlanarQuadrotor.nominal_rate` (:mod:`hj_envs.policy`)
+NOMINAL_LEVEL, NOMINAL_RATE = 0.05, 20.0
 
 
 class PlanarQuadrotor(ControlAffineSystem):
@@ -98,6 +107,8 @@ class PlanarQuadrotor(ControlAffineSystem):
         v_max: float = 2.0,
         omega_max: float = 6.0,
         horizon: float = 1.0,
+        nominal_level: float | None = NOMINAL_LEVEL,
+        nominal_rate: float | None = NOMINAL_RATE,
     ):
         hover = mass * gravity / 2.0
         thrust_min = (1.0 - NORMALIZED_RANGE) * hover if thrust_min is None else thrust_min
@@ -120,6 +131,14 @@ class PlanarQuadrotor(ControlAffineSystem):
                              f"(2 thrust_max = {2 * thrust_max} <= m g = {mass * gravity})")
         if wind < 0 or z_margin < 0 or not ceiling > ground:
             raise ValueError("PlanarQuadrotor: need wind >= 0, z_margin >= 0, ceiling > ground")
+        if nominal_level is not None and not (math.isfinite(nominal_level) and nominal_level >= 0):
+            raise ValueError(f"PlanarQuadrotor: nominal_level must be None or finite and >= 0, "
+                             f"got {nominal_level!r}")
+        if nominal_rate is not None and not (math.isfinite(nominal_rate) and nominal_rate > 0):
+            raise ValueError(f"PlanarQuadrotor: nominal_rate must be None or finite and > 0, got "
+                             f"{nominal_rate!r}")
+        self.nominal_level = None if nominal_level is None else float(nominal_level)
+        self.nominal_rate = None if nominal_rate is None else float(nominal_rate)
         self.mass, self.arm, self.inertia, self.gravity = (float(mass), float(arm),
                                                            float(inertia), float(gravity))
         self.thrust_min, self.thrust_max = float(thrust_min), float(thrust_max)
@@ -159,6 +178,24 @@ class PlanarQuadrotor(ControlAffineSystem):
         rows = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]
         return rows if self.wind > 0 else None
 
+    def nominal_control(self, x):
+        """The hover stabiliser, ``[B, 6] -> [B, 2]`` thrusts in ``[T_min, T_max]``: brake to a
+        stop wherever it is. The outer loop asks for ``a = -k_v (vx, vz)`` (clipped to
+        ``max_accel``, :data:`HOVER_GAINS`); the thrust vector ``m (a + g e_z)`` sets the
+        collective thrust and the pitch ``theta_d = atan2(a_x, a_z + g)``; the inner loop asks
+        for ``theta'' = k_theta (theta_d - theta) - k_omega omega`` through the thrust
+        difference. The same cascade as the goal task's greedy agent, with no position term."""
+        kv, (ax_max, az_max) = HOVER_GAINS["k_v"], HOVER_GAINS["max_accel"]
+        k_th, k_om = HOVER_GAINS["attitude"]
+        ax = (-kv * x[..., 3]).clamp(-ax_max, ax_max)
+        az = (-kv * x[..., 4]).clamp(-az_max, az_max)
+        fx, fz = self.mass * ax, self.mass * (az + self.gravity)
+        collective = torch.hypot(fx, fz)
+        err = torch.remainder(torch.atan2(fx, fz) - x[..., 2] + math.pi, 2 * math.pi) - math.pi
+        diff = (k_th * err - k_om * x[..., 5]) / self.torque_gain
+        u = torch.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], -1)
+        return u.clamp(self.thrust_min, self.thrust_max)
+
     def target_columns(self, s, ops):
         dx, dz = s[0] - self.obstacle[0], s[1] - self.obstacle[1]
         obstacle = ops.sqrt(dx * dx + dz * dz) - self.obstacle_radius
@@ -173,5 +210,6 @@ class PlanarQuadrotor(ControlAffineSystem):
             "obstacle_radius": self.obstacle_radius, "x_extent": self.x_extent,
             "z_margin": self.z_margin, "theta_max": self.theta_max, "v_max": self.v_max,
             "omega_max": self.omega_max,
-            "horizon": self.horizon,
+            "horizon": self.horizon, "nominal_level": self.nominal_level,
+            "nominal_rate": self.nominal_rate,
         }

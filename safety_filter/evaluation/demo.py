@@ -35,9 +35,17 @@ def pursuit_policy(env: gym.Env, gain: float = 3.0) -> Callable[[np.ndarray], np
     """Steer every Dubins car of ``env`` at its goal: ``a = clip(gain * heading error, -1, 1)``.
 
     On Air3D (``hj_envs/Air3D-v0``) the evader steers at its waypoint, which the observation gives
-    in the evader's frame (``obs[3:5]``), and ignores the pursuer."""
+    in the evader's frame (``obs[3:5]``), and ignores the pursuer. On a task with a greedy agent of
+    its own (``task.tracking_action``: the cart-pole's LQR set-point tracker, the quadrotor's PD
+    flight straight at its goal) that agent is returned."""
     base = env.unwrapped
     system = base.system
+    tracker = getattr(base.task, "tracking_action", None)
+    if tracker is not None:
+        def track(obs: np.ndarray) -> np.ndarray:
+            return np.asarray(tracker(obs), dtype=np.float32)
+
+        return track
     if system.name == "air3d":
         def evade(obs: np.ndarray) -> np.ndarray:
             err = math.atan2(float(obs[4]), float(obs[3]))
@@ -77,6 +85,8 @@ def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
+    if system.name in CLASSIC_PLOTS:
+        return _plot_classic(system, raw, filtered, goals, out)
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), sharey=True)
     single = system.name in ("dubins3d", "air3d", "dubins3d-layout")
     cars = [(0, 1)] if single else [(0, 1), (2, 3), (4, 5)]
@@ -98,6 +108,47 @@ def plot_demo(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str
         ax.set_aspect("equal")
         ax.set_xlim(system.domain_low[0], system.domain_high[0])
         ax.set_ylim(system.domain_low[1], system.domain_high[1])
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+#: the classics' demo panels: system name -> (x index, y index, x label, y label)
+CLASSIC_PLOTS = {"cartpole": (0, 2, "cart position x (m)", "pole angle theta (rad)"),
+                 "quadrotor2d": (0, 1, "x (m)", "z (m)")}
+
+
+def _plot_classic(system, raw: EpisodeStats, filtered: EpisodeStats, goals, out: str) -> None:
+    """The cart-pole's paths in the ``(x, theta)`` plane with its failure box, the quadrotor's in
+    the room (ground, ceiling, obstacle and goal)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    ix, iy, xlabel, ylabel = CLASSIC_PLOTS[system.name]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), sharey=True)
+    for ax, stats, title in ((axes[0], raw, "greedy agent"), (axes[1], filtered, "with safety filter")):
+        if system.name == "cartpole":
+            ax.add_patch(Rectangle((-system.x_threshold, -system.theta_threshold),
+                                   2 * system.x_threshold, 2 * system.theta_threshold,
+                                   fill=False, color="tab:red", lw=1.2))
+        else:
+            ax.add_patch(Circle(system.obstacle, system.obstacle_radius, color="tab:red", alpha=0.4))
+            for z in (system.ground, system.ceiling):
+                ax.axhline(z, color="tab:red", lw=1.2)
+            for gx, gy, r in goals:
+                ax.add_patch(Circle((gx, gy), r, color="tab:green", alpha=0.3))
+        for j, path in enumerate(stats.paths):
+            ax.plot(path[:, ix], path[:, iy], lw=0.8, color=f"C{j % 10}")
+        ax.set_title(f"{title}: {stats.failures}/{len(stats.returns)} failures")
+        ax.set_xlabel(xlabel)
+        ax.set_xlim(system.domain_low[ix], system.domain_high[ix])
+        ax.set_ylim(system.domain_low[iy], system.domain_high[iy])
+        if system.name == "quadrotor2d":
+            ax.set_aspect("equal")
+    axes[0].set_ylabel(ylabel)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -108,7 +108,7 @@ class BarrierMode:
         horizon = float(self.system.horizon)
         avoid = t_left is None
         tau_now = horizon if avoid else t_left.clamp(0.0, horizon)
-        w, b, _, grad = self.barrier_halfspace(states, tau_now)
+        w, b, v_now, grad = self.barrier_halfspace(states, tau_now)
         projected, lam, feasible = project_halfspace_box(a, w, b)
         moved = feasible & (lam > 0)
         proposal = torch.where(moved[:, None], projected.to(torch.float32), a)
@@ -126,7 +126,8 @@ class BarrierMode:
             x_rows = states[rows].to(torch.float32)
             act = torch.empty((rows.numel(), a.shape[1]), dtype=torch.float32, device=a.device)
             if fresh.any():
-                act[fresh] = self._action_of_gradient(x_rows[fresh], grad[rows[fresh]])
+                act[fresh] = self._action_of_gradient(x_rows[fresh], grad[rows[fresh]],
+                                                      v_now[rows[fresh]])
             if (~fresh).any():
                 act[~fresh] = self.safe_action(states[rows[~fresh]], tau[~fresh])
             applied[rows] = act

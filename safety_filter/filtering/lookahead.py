@@ -81,7 +81,9 @@ class Lookahead:
         return v[worst, rows], nxt.reshape(c, b, -1)[worst, rows]
 
     def safe_action(self, states: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
-        """``clip(2 (u* - lo) / (hi - lo) - 1, -1, 1)`` with ``u* = u*(x, grad V(x, tau))``:
+        """``clip(2 (u - lo) / (hi - lo) - 1, -1, 1)`` with ``u`` the value policy's control
+        (:meth:`~hj_envs.system.ControlAffineSystem.policy_control`, ``u*(x, grad V(x, tau))``
+        unless the system has a nominal stabiliser):
         ``[B, n], [B] | float -> [B, m]`` float32 (one value-and-gradient call)."""
         return self.safe_action_and_gradient(states, tau)[0]
 
@@ -92,8 +94,8 @@ class Lookahead:
         x = states.to(torch.float32)
         t = torch.as_tensor(tau, device=x.device).to(torch.float32)
         with torch.no_grad():
-            _, grad = self.value_function.value_and_gradient(x, t)
-        action = self._action_of_gradient(x, grad)
+            value, grad = self.value_function.value_and_gradient(x, t)
+        action = self._action_of_gradient(x, grad, value)
         if self.backup == "robust":
             action = self.robust_step(states, action, tau)
         return action, grad
@@ -129,9 +131,11 @@ class Lookahead:
         best = vals.argmax(0) if self.system.mode == "avoid" else vals.argmin(0)
         return torch.stack(cands, 0)[best, torch.arange(r, device=action.device)]
 
-    def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-        """The optimal control's action for float32 states ``[B, n]`` and ``grad V [B, n]``."""
-        u = self.system.optimal_control(x, grad).to(torch.float64)
+    def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor, value: torch.Tensor
+                            ) -> torch.Tensor:
+        """The value policy's action (:meth:`~hj_envs.system.ControlAffineSystem.policy_control`)
+        for float32 states ``[B, n]``, ``grad V [B, n]`` and ``V [B]``."""
+        u = self.system.policy_control(x, value, grad).to(torch.float64)
         lo = torch.as_tensor(self._lo, device=u.device)
         hi = torch.as_tensor(self._hi, device=u.device)
         return (2.0 * (u - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0).to(torch.float32)

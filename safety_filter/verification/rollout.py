@@ -226,13 +226,14 @@ class DomainBox:
 
 def _policy_step(vf, system, x: torch.Tensor, tau: float, dt: float, method: str,
                  d: torch.Tensor | None = None) -> torch.Tensor:
-    """One step of the value-induced control; the disturbance is ``d`` (``[B, k]``) when given,
-    else its best response to the learned value."""
-    _, grad = vf.value_and_gradient(x, tau)
+    """One step of the value-induced control
+    (:meth:`~hj_envs.system.ControlAffineSystem.policy_control`); the disturbance is ``d``
+    (``[B, k]``) when given, else its best response to the learned value."""
+    value, grad = vf.value_and_gradient(x, tau)
     if not torch.isfinite(grad).all():
         raise ValueError(f"value function returned a non-finite gradient at tau={tau:g} "
                          f"({int((~torch.isfinite(grad)).any(-1).sum())} of {x.shape[0]} states)")
-    u = system.optimal_control(x, grad)
+    u = system.policy_control(x, value, grad)
     if d is None:
         d = system.optimal_disturbance(x, grad)
     return step_tensor(system, x, u, dt, method, d)
