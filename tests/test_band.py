@@ -111,6 +111,43 @@ def test_step_value_change_of_the_exact_value_is_the_step_length():
         assert change == pytest.approx(dt, rel=1e-3)
 
 
+class _Cliff(ValueFunction):
+    """``||x|| - R``, minus 10 within 0.08 of the disk: a value that falls far past any level in
+    one step (as the cart-pole's does at the edge of the viable pole rates)."""
+
+    def __init__(self, system):
+        self.system = system
+
+    def value(self, x, tau):
+        r = x.norm(dim=-1)
+        return r - R - 10.0 * (r < R + 0.08).to(x.dtype)
+
+    def fingerprint(self):
+        return {"kind": "test-band-cliff", "sha256": "2" * 64}
+
+
+def test_step_value_change_counts_drops_down_to_the_level_only():
+    system, dt = _si(), 0.05
+    env = SimpleNamespace(unwrapped=SimpleNamespace(
+        system=system, task=SimpleNamespace(dt=dt), substeps=1, integrator="euler"))
+    vf = _Cliff(system)
+    plain = step_value_change(vf, env, 0.1, samples=2000, floor=False)
+    floored = step_value_change(vf, env, 0.1, samples=2000, floor=True)
+    assert plain > 9.0  # the depth of the cliff
+    # V(x) - max(V(x'), delta) <= V(x) - V(x') on the smooth part, <= dt anyway here
+    assert floored == pytest.approx(dt, rel=1e-3)
+    assert step_value_change(vf, env, 0.1, samples=2000) == floored  # avoid: floored by default
+    # the bound it gives holds: a state whose step lands at or below the level lies within
+    # ``floored`` of it
+    x = system.sample_domain(20000, torch.Generator().manual_seed(0))
+    v = vf.value(x, T)
+    for u in (torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 1.0]])):
+        y = x - dt * u.expand_as(x) * x.sign()  # towards the disk along each axis
+        crossed = (v > 0.1) & (vf.value(y, T) <= 0.1)
+        assert bool(crossed.any())
+        assert bool((v[crossed] <= 0.1 + floored + 1e-6).all())
+
+
 def test_band_file_is_bound_to_its_certificate(tmp_path):
     vf = ShiftedValueFunction(analytic_value_function(_si()), 0.15)
     res = verify(vf, 0.02, 1e-3, seed=0, **FAST)

@@ -77,8 +77,8 @@ def _record(result) -> dict:
 
 
 def step_value_change(vf, env, delta: float, samples: int = 4096, seed: int = 0,
-                      dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
-                      ) -> float:
+                      dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu",
+                      floor: bool | None = None) -> float:
     """The largest one-step change of ``V(., T)`` towards the boundary over one env step.
 
     ``samples`` states uniform on the recovered set (``{V(x, T) > delta}``, avoid) are stepped by
@@ -87,6 +87,18 @@ def step_value_change(vf, env, delta: float, samples: int = 4096, seed: int = 0,
     corners (at most 16, the rest at random) and with the steepest-descent control
     ``u*(x, -grad V)``; returns the largest drop ``V(x) - V(x')`` (reach: the largest rise), at
     least 0. An empirical maximum, used to size the band, not part of any guarantee.
+
+    ``floor=True`` counts a drop only down to ``delta``: ``V(x) - max(V(x'), delta)`` (reach:
+    ``min(V(x'), delta) - V(x)``). That still bounds where plans start: a plan starts at ``x``
+    whose look-ahead ``x'`` has ``V(x') <= delta + margin``, so ``V(x) <= delta + margin +
+    drop`` with either count. It differs where one step can fall far past ``delta``, as a
+    cart-pole's value does at the edge of the viable pole rates, where it falls to -26 in one
+    step of 0.02 s from ``V = 0.18``: there the plain maximum is the depth of that fall, not a
+    distance inside the set. ``floor=None`` (the default, as the derived margin and the band
+    width use it) floors avoid filters and not reach filters: on every shipped avoid model the
+    two counts agree (measured at this change); on ``rocket-landing`` the floor would move the
+    derived margin from 3.685 to 3.513, so reach keeps the plain count its published filter and
+    RL-suite records were made with.
     """
     from hj_envs.integrators import step_tensor  # noqa: PLC0415
 
@@ -95,6 +107,8 @@ def step_value_change(vf, env, delta: float, samples: int = 4096, seed: int = 0,
     if not system.same_as(base.system):
         raise ValueError("the env's system is not the value function's")
     h, substeps = base.task.dt / base.substeps, int(base.substeps)
+    if floor is None:
+        floor = system.mode == "avoid"
     gen = torch.Generator(device=device)
     gen.manual_seed(derive_seed(seed, 4_000_001))
     x, v, _, _ = sample_level_set(vf, int(samples), float(delta), gen, dtype, device)
@@ -112,7 +126,10 @@ def step_value_change(vf, env, delta: float, samples: int = 4096, seed: int = 0,
         y = x
         for _ in range(substeps):
             y = step_tensor(system, y, u, h, base.integrator)
-        dv = _values(vf, y, system.horizon) - v
+        vy = _values(vf, y, system.horizon)
+        if floor:
+            vy = vy.clamp(min=delta) if system.mode == "avoid" else vy.clamp(max=delta)
+        dv = vy - v
         change = -dv if system.mode == "avoid" else dv
         worst = max(worst, float(change.max()))
     return worst
