@@ -156,3 +156,25 @@ def test_filter_backup_applies_the_stabiliser_above_the_level():
     assert bool(keep.any()) and bool((~keep).any())
     assert torch.allclose(action[keep], (_lqr(x[keep]).double() / 10.0).clamp(-1, 1).float(),
                           atol=1e-6)
+
+
+def test_a_certificate_names_the_stabilised_policy():
+    """The guarantee's words name the stabiliser and its gate from the recorded system (a
+    certified single-integrator result, its system spec swapped for cart-poles')."""
+    import dataclasses
+
+    from hj_envs.systems import SingleIntegrator, analytic_value_function
+    from hj_envs.value import ShiftedValueFunction
+    from safety_filter import verify
+
+    si = SingleIntegrator(mode="avoid", horizon=0.5, radius=0.25)
+    res = verify(ShiftedValueFunction(analytic_value_function(si), 0.15), 0.05, 1e-3, seed=0,
+                 rollout_config=RolloutConfig(dt=0.05), progress=False, dt_check_samples=0)
+    assert res.certified
+    gated = dataclasses.replace(res, system_spec=CartPole().spec()).guarantee
+    assert ("under the value-induced policy with the system's nominal stabiliser where V > 0.05 "
+            "while it keeps dV/dt >= -50 (V - 0.05)") in gated
+    level_only = dataclasses.replace(res, system_spec=CartPole(nominal_rate=None).spec())
+    assert "stabiliser where V > 0.05 (hj_envs.policy)" in level_only.guarantee
+    for spec in (CartPole(nominal_level=None).spec(), si.spec()):
+        assert "stabiliser" not in dataclasses.replace(res, system_spec=spec).guarantee

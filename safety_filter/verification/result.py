@@ -141,6 +141,18 @@ class VerificationResult:
         return (f", against every member of the adversary family: {'; '.join(parts)}{seed}; "
                 "this is not a worst case over all disturbance signals")
 
+    def _policy_note(self) -> str:
+        """The stabiliser clause of the guarantee, for a system whose value policy hands over to
+        a nominal controller (:mod:`hj_envs.policy`; empty otherwise)."""
+        params = (self.system_spec or {}).get("params", {})
+        level = params.get("nominal_level")
+        if level is None:
+            return ""
+        rate = params.get("nominal_rate")
+        gate = "" if rate is None else f" while it keeps dV/dt >= -{rate:g} (V - {level:g})"
+        return (f" with the system's nominal stabiliser where V > {level:g}{gate} "
+                "(hj_envs.policy)")
+
     def _domain_word(self) -> str:
         """``domain``; for one layout of a parameterised system the layout it is fixed at, and
         for a parameterised system's joint certificate the joint domain."""
@@ -186,7 +198,8 @@ class VerificationResult:
                 f"With probability at least 1 - {self.beta:g} over the verification samples, at "
                 f"most a fraction {self.epsilon:g} (by volume) of the recovered "
                 f"{'safe' if self.mode == 'avoid' else 'reach'} set {rec} {bad} under the "
-                f"value-induced policy ({rollout_s}){self._adversary_note()}; the states inside "
+                f"value-induced policy{self._policy_note()} ({rollout_s}){self._adversary_note()};"
+                f" the states inside "
                 f"it that truly lie "
                 f"{'in the backward reachable tube' if self.mode == 'avoid' else 'outside the reach set'}"
                 f" are among those. {self._basis(kk)}{self._band_note()}{dt_note}")
