@@ -1,12 +1,10 @@
 """``hjr demo``: an agent with and without the safety filter, on a shipped verified model.
 
 Avoid models (dubins3d-avoid, multi-vehicle-collision, dubins3d-avoid-wind, air3d,
-dubins3d-layout, cartpole): the agent steers each car straight at its goal (pure pursuit), so on
+dubins3d-layout): the agent steers each car straight at its goal (pure pursuit), so on
 ``Dubins3DAvoid-v0`` it drives into the obstacle (on ``Dubins3DAvoidRandomLayout-v0`` into each
 episode's own obstacle), on ``MultiVehicleCollision-v0`` the cars meet in the centre, and on ``Air3D-v0`` the
-evader flies at its waypoint, straight at the pursuer coming the other way; on ``CartPoleSafe-v0``
-an LQR tracker chases a set-point that sweeps towards the track's ends faster than the pole
-allows, and tips it. The same agent behind
+evader flies at its waypoint, straight at the pursuer coming the other way. The same agent behind
 :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
 collisions, successes and interventions, splits the failures by whether the episode started
 inside the certified set (the filter promises nothing from outside it), and saves a picture of
@@ -34,7 +32,7 @@ from hjr.commands import add_command
 from hjr.errors import CLIError
 
 AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
-                "dubins3d-layout", "cartpole")
+                "dubins3d-layout")
 REACH_MODELS = ("rocket-landing", "dubins3d-reach")
 DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
