@@ -21,8 +21,9 @@ task's greedy agent (``task.tracking_action``) runs ``N`` first episodes of the 
 :class:`~safety_filter.VectorSafetyFilterWrapper` at the defaults every filter entry point shares;
 failures are split by whether the start lies in the certified set.
 
-Nothing is verified here: the certificate (``hjr verify``/``hjr refine``) is read and checked
-against the model (its value-function fingerprint must match the weights).
+Nothing is verified here: the certificate (``hjr verify``/``hjr refine``) is read with
+:func:`safety_filter.verification.result.load_certificate`, which checks its seal and that it is
+bound to the model's weights and system.
 """
 
 from __future__ import annotations
@@ -37,18 +38,17 @@ import torch
 
 def checks(model: str, certificate: str, truth: str | None, samples: int, seed: int) -> dict:
     from hj_envs.metrics import compare_sets, set_volumes
+    from safety_filter.verification.result import load_certificate
     from training.io import load_value_function
 
     vf = load_value_function(model)
-    cert = json.loads(Path(certificate).read_text())
-    if cert.get("value_function", {}).get("sha256") != vf.fingerprint().get("sha256"):
-        raise SystemExit(f"{certificate} is not a certificate of {model} (fingerprints differ)")
-    delta, certified = float(cert["delta"]), bool(cert["certified"])
+    res = load_certificate(certificate, vf)  # checks the seal and the binding to vf
+    delta, certified = float(res.delta), bool(res.certified)
     t0 = time.perf_counter()
     vol = set_volumes(vf, delta=delta, n_samples=samples, seed=seed)
     out: dict = {"model": str(model), "certificate": str(certificate), "system": vf.system.spec(),
-                 "delta": delta, "certified": certified, "epsilon": cert["epsilon"],
-                 "beta": cert["beta"], "validation": (cert.get("extra") or {}).get("validation"),
+                 "delta": delta, "certified": certified, "epsilon": res.epsilon,
+                 "beta": res.beta, "validation": (res.extra or {}).get("validation"),
                  "samples": samples, "seed": seed,
                  "learned_fraction": vol["learned_fraction"],
                  "certified_fraction": vol["recovered_fraction"] if certified else 0.0}

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["FloatOps", "NumpyOps", "TorchOps", "ops_for"]
+__all__ = ["FloatOps", "NumpyOps", "TorchOps", "ops_for", "stack_columns"]
 
 
 class FloatOps:
@@ -92,3 +92,14 @@ def ops_for(value: Any) -> type:
     if isinstance(value, np.ndarray):
         return NumpyOps
     return FloatOps
+
+
+def stack_columns(cols, like: torch.Tensor) -> torch.Tensor:
+    """Stack columns into ``[B, k]``, broadcasting scalar entries to the batch of ``like``."""
+    batch = like.shape[:-1]
+    out = [
+        c if isinstance(c, torch.Tensor) and c.shape == batch
+        else torch.as_tensor(c, dtype=like.dtype, device=like.device).expand(batch)
+        for c in cols
+    ]
+    return torch.stack(out, dim=-1)

@@ -1,4 +1,4 @@
-"""The value-induced policy with a nominal stabiliser (:meth:`ControlAffineSystem.policy_control`).
+"""The value-induced policy with a nominal stabiliser (``ControlAffineSystem.policy_control``).
 
 The paper's policy is ``u*(x, tau) = argmax_u <grad V(x, tau), G(x) u>`` (avoid), so it is only
 as good as the sign of the switching function ``G^T grad V``. Where a state has margin in the
@@ -30,23 +30,66 @@ it applies the same one.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["value_policy_control"]
+from hj_envs.ops import stack_columns
+
+__all__ = ["StabilisedPolicy"]
 
 
-def value_policy_control(system, x: torch.Tensor, value: torch.Tensor, p: torch.Tensor
-                         ) -> torch.Tensor:
-    """The rule of the module docstring for ``system`` (which sets ``nominal_level``): states
-    ``x [B, n]``, values ``V(x, tau) [B]``, gradients ``p = grad_x V [B, n]`` -> ``[B, m]``."""
-    if system.mode != "avoid":
-        raise ValueError(f"{system.name}: a nominal stabiliser is for avoid systems")
-    u_star = system.optimal_control(x, p)
-    u_nom = system.nominal_control(x).to(u_star.dtype)
-    margin = value - system.nominal_level
-    keep = margin > 0
-    if system.nominal_rate is not None:
-        d = system.optimal_disturbance(x, p)
-        rate = (p * system.dynamics(x, u_nom, d)).sum(-1)
-        keep = keep & (rate >= -system.nominal_rate * margin)
-    return torch.where(keep.reshape(-1, *([1] * (u_star.ndim - 1))), u_nom, u_star)
+class StabilisedPolicy:
+    """The policy part of :class:`~hj_envs.system.ControlAffineSystem` (a base class of it):
+    :meth:`policy_control` and the stabiliser it may hand over to (module docstring)."""
+
+    #: the level ``kappa`` above which the value's policy may hand over to
+    #: :meth:`nominal_control` (None: ``u*`` everywhere), and the gate's rate ``gamma`` (None:
+    #: no gate); a system with a stabiliser sets both with :meth:`_setup_nominal`
+    nominal_level: float | None = None
+    nominal_rate: float | None = None
+
+    def _setup_nominal(self, level: float | None, rate: float | None,
+                       level_max: float = math.inf) -> None:
+        """Set :attr:`nominal_level` (None or finite in ``[0, level_max)``) and
+        :attr:`nominal_rate` (None or finite ``> 0``), after ``_setup`` (avoid systems only)."""
+        name = type(self).__name__
+        if level is not None and not (math.isfinite(level) and 0 <= level < level_max):
+            raise ValueError(f"{name}: nominal_level must be None or in [0, {level_max:g}), got "
+                             f"{level!r}")
+        if rate is not None and not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"{name}: nominal_rate must be None or finite and > 0, got {rate!r}")
+        if level is not None and self.mode != "avoid":
+            raise ValueError(f"{name}: a nominal stabiliser is for avoid systems")
+        self.nominal_level = None if level is None else float(level)
+        self.nominal_rate = None if rate is None else float(rate)
+
+    def nominal_control(self, x: torch.Tensor) -> torch.Tensor:
+        """A nominal stabiliser ``[B, n] -> [B, m]`` (admissible controls), for systems that set
+        :attr:`nominal_level`; the base class has none."""
+        raise NotImplementedError(f"{type(self).__name__} has no nominal controller")
+
+    def policy_control(self, x: torch.Tensor, value: torch.Tensor, p: torch.Tensor
+                       ) -> torch.Tensor:
+        """The value-induced policy's control, ``[B, n], [B], [B, n] -> [B, m]``, the one every
+        rollout, certificate, audit and filter backup applies: ``optimal_control`` unless the
+        system has a nominal stabiliser, the rule of the module docstring then (values
+        ``V(x, tau)``, gradients ``p = grad_x V``)."""
+        if self.nominal_level is None:
+            return self.optimal_control(x, p)
+        self._check(x)
+        self._check(p, "p")
+        # one pass over f, G and E: <p, f + G u + E d> = p.f + (G^T p).u + (E^T p).d
+        p_f, pG, pE = self._input_directions(x, p)
+        pG = stack_columns(pG, x)
+        u_star = self.control_set.extreme_point(self.sign * pG)  # optimal_control(x, p)
+        u_nom = self.nominal_control(x).to(u_star.dtype)
+        margin = value - self.nominal_level
+        keep = margin > 0
+        if self.nominal_rate is not None:
+            rate = p_f + (pG * u_nom).sum(-1)
+            if pE is not None:  # the disturbance's best response, optimal_disturbance(x, p)
+                pE = stack_columns(pE, x)
+                rate = rate + (pE * self.disturbance_set.extreme_point(-self.sign * pE)).sum(-1)
+            keep = keep & (rate >= -self.nominal_rate * margin)
+        return torch.where(keep.reshape(-1, *([1] * (u_star.ndim - 1))), u_nom, u_star)

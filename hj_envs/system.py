@@ -26,6 +26,8 @@ import numpy as np
 import torch
 
 from hj_envs.ops import TorchOps
+from hj_envs.ops import stack_columns as _stack
+from hj_envs.policy import StabilisedPolicy
 from hj_envs.sets import InputSet
 
 __all__ = ["ControlAffineSystem", "Column", "MODES", "canonical"]
@@ -76,18 +78,7 @@ def _apply_matrix(acc: list[Column], M: list[list[Column]], v: Sequence[Column],
     return out
 
 
-def _stack(cols: Sequence[Column], like: torch.Tensor) -> torch.Tensor:
-    """Stack columns into ``[B, k]``, broadcasting scalar entries to the batch of ``like``."""
-    batch = like.shape[:-1]
-    out = [
-        c if isinstance(c, torch.Tensor) and c.shape == batch
-        else torch.as_tensor(c, dtype=like.dtype, device=like.device).expand(batch)
-        for c in cols
-    ]
-    return torch.stack(out, dim=-1)
-
-
-class ControlAffineSystem:
+class ControlAffineSystem(StabilisedPolicy):
     """Base class of every system. Subclasses set the class attributes and the four column methods.
 
     Class attributes:
@@ -119,11 +110,6 @@ class ControlAffineSystem:
     #: sup over the domain and inputs of ``-dl/dt`` (how fast l can fall), if known; lets rollouts
     #: stop a trajectory early once it can no longer reach ``l <= 0`` in the remaining time.
     target_rate_bound: float | None = None
-    #: the level above which the value's policy may hand over to :meth:`nominal_control` (avoid
-    #: systems with a stabiliser; None: ``u*`` everywhere), and the rate ``gamma`` of the
-    #: value-decrease gate on it (None: no gate); see :meth:`policy_control`.
-    nominal_level: float | None = None
-    nominal_rate: float | None = None
 
     def _setup(
         self,
@@ -409,21 +395,6 @@ class ControlAffineSystem:
         self._check(p, "p")
         _, _, pE = self._input_directions(x, p)
         return self.disturbance_set.extreme_point(-self.sign * _stack(pE, x))
-
-    def nominal_control(self, x: torch.Tensor) -> torch.Tensor:
-        """A nominal stabiliser ``[B, n] -> [B, m]`` (admissible controls), for systems that set
-        :attr:`nominal_level`; the base class has none."""
-        raise NotImplementedError(f"{type(self).__name__} has no nominal controller")
-
-    def policy_control(self, x: torch.Tensor, value: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        """The value-induced policy's control, ``[B, n], [B], [B, n] -> [B, m]``, the one every
-        rollout, certificate, audit and filter backup applies: :meth:`optimal_control` unless
-        the system has a nominal stabiliser (:func:`hj_envs.policy.value_policy_control`)."""
-        if self.nominal_level is None:
-            return self.optimal_control(x, p)
-        from hj_envs.policy import value_policy_control
-
-        return value_policy_control(self, x, value, p)
 
     def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """``H(x, p) = max_u min_d <p, f(x, u, d)>`` (avoid) / ``min_u max_d`` (reach): ``[B]``."""

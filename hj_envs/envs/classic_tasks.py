@@ -125,13 +125,12 @@ class Quadrotor2DGoalTask(GoalDiskTask):
     dt = 1.0 / 60.0
     max_episode_steps = 300
 
-    #: gains of :meth:`tracking_action`: position (1/s^2, 1/s), the horizontal and vertical
+    #: gains of :meth:`tracking_action`: position (1/s^2, 1/s) and the horizontal and vertical
     #: accelerations it asks for at most (m/s^2; the default rotors, within 10% of hover, hold
-    #: the altitude up to a 0.43 rad tilt and lift at 0.98 m/s^2), attitude (1/s^2, 1/s; natural
-    #: frequency 10 rad/s, critically damped)
+    #: the altitude up to a 0.43 rad tilt and lift at 0.98 m/s^2); the attitude loop is the
+    #: system's (:meth:`~hj_envs.systems.quadrotor2d.PlanarQuadrotor.cascade_thrusts`)
     POSITION_GAINS = (2.0, 2.5)
     MAX_ACCEL = (2.0, 0.8)
-    ATTITUDE_GAINS = (100.0, 20.0)
 
     def __init__(self, system: ControlAffineSystem, goal: tuple[float, float] = (1.5, 1.0),
                  goal_radius: float = 0.15):
@@ -155,10 +154,5 @@ class Quadrotor2DGoalTask(GoalDiskTask):
         ax_max, az_max = self.MAX_ACCEL
         ax = np.clip(kp * (self.goal[0] - o[..., 0]) - kd * o[..., 3], -ax_max, ax_max)
         az = np.clip(kp * (self.goal[1] - o[..., 1]) - kd * o[..., 4], -az_max, az_max)
-        fx, fz = sys.mass * ax, sys.mass * (az + sys.gravity)
-        collective = np.hypot(fx, fz)
-        theta_err = np.remainder(np.arctan2(fx, fz) - o[..., 2] + math.pi, 2 * math.pi) - math.pi
-        k_th, k_om = self.ATTITUDE_GAINS
-        diff = (k_th * theta_err - k_om * o[..., 5]) / sys.torque_gain
-        thrusts = np.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], axis=-1)
+        thrusts = sys.cascade_thrusts(ax, az, o[..., 2], o[..., 5], np)
         return control_to_action(sys, thrusts)

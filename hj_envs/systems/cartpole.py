@@ -135,15 +135,6 @@ class CartPole(ControlAffineSystem):
                              "< theta_extent < pi / 2 (the domain must hold failed states)")
         if x_dot_max <= 0 or theta_dot_max <= 0:
             raise ValueError("CartPole: need x_dot_max, theta_dot_max > 0")
-        if nominal_level is not None and not (math.isfinite(nominal_level)
-                                              and 0 <= nominal_level < 1):
-            raise ValueError(f"CartPole: nominal_level must be None or in [0, 1) (l <= 1), got "
-                             f"{nominal_level!r}")
-        if nominal_rate is not None and not (math.isfinite(nominal_rate) and nominal_rate > 0):
-            raise ValueError(f"CartPole: nominal_rate must be None or finite and > 0, got "
-                             f"{nominal_rate!r}")
-        self.nominal_level = None if nominal_level is None else float(nominal_level)
-        self.nominal_rate = None if nominal_rate is None else float(nominal_rate)
         self.gravity, self.cart_mass, self.pole_mass = float(gravity), float(cart_mass), \
             float(pole_mass)
         self.half_length, self.force_max = float(half_length), float(force_max)
@@ -158,6 +149,7 @@ class CartPole(ControlAffineSystem):
             domain=((-self.x_extent, -self.x_dot_max, -self.theta_extent, -self.theta_dot_max),
                     (self.x_extent, self.x_dot_max, self.theta_extent, self.theta_dot_max)),
         )
+        self._setup_nominal(nominal_level, nominal_rate, level_max=1.0)  # l <= 1
 
     @property
     def exit_dims(self) -> tuple[int, ...]:

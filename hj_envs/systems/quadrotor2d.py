@@ -63,7 +63,8 @@ import torch
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["CRAZYFLIE", "HOVER_GAINS", "NOMINAL_LEVEL", "NOMINAL_RATE", "NORMALIZED_RANGE", "PlanarQuadrotor"]
+__all__ = ["CRAZYFLIE", "HOVER_GAINS", "NOMINAL_LEVEL", "NOMINAL_RATE", "NORMALIZED_RANGE",
+           "PlanarQuadrotor"]
 
 #: safe-control-gym's Crazyflie 2.0 (``cf2x.urdf``; ``base_aviary.py`` for g and the thrust ratio)
 CRAZYFLIE = {"mass": 0.027, "arm": 0.0397, "inertia": 1.4e-5, "gravity": 9.8,
@@ -131,14 +132,6 @@ class PlanarQuadrotor(ControlAffineSystem):
                              f"(2 thrust_max = {2 * thrust_max} <= m g = {mass * gravity})")
         if wind < 0 or z_margin < 0 or not ceiling > ground:
             raise ValueError("PlanarQuadrotor: need wind >= 0, z_margin >= 0, ceiling > ground")
-        if nominal_level is not None and not (math.isfinite(nominal_level) and nominal_level >= 0):
-            raise ValueError(f"PlanarQuadrotor: nominal_level must be None or finite and >= 0, "
-                             f"got {nominal_level!r}")
-        if nominal_rate is not None and not (math.isfinite(nominal_rate) and nominal_rate > 0):
-            raise ValueError(f"PlanarQuadrotor: nominal_rate must be None or finite and > 0, got "
-                             f"{nominal_rate!r}")
-        self.nominal_level = None if nominal_level is None else float(nominal_level)
-        self.nominal_rate = None if nominal_rate is None else float(nominal_rate)
         self.mass, self.arm, self.inertia, self.gravity = (float(mass), float(arm),
                                                            float(inertia), float(gravity))
         self.thrust_min, self.thrust_max = float(thrust_min), float(thrust_max)
@@ -159,6 +152,7 @@ class PlanarQuadrotor(ControlAffineSystem):
                     (self.x_extent, self.ceiling + self.z_margin, self.theta_max, self.v_max,
                      self.v_max, self.omega_max)),
         )
+        self._setup_nominal(nominal_level, nominal_rate)
 
     @property
     def exit_dims(self) -> tuple[int, ...]:
@@ -186,15 +180,24 @@ class PlanarQuadrotor(ControlAffineSystem):
         for ``theta'' = k_theta (theta_d - theta) - k_omega omega`` through the thrust
         difference. The same cascade as the goal task's greedy agent, with no position term."""
         kv, (ax_max, az_max) = HOVER_GAINS["k_v"], HOVER_GAINS["max_accel"]
-        k_th, k_om = HOVER_GAINS["attitude"]
         ax = (-kv * x[..., 3]).clamp(-ax_max, ax_max)
         az = (-kv * x[..., 4]).clamp(-az_max, az_max)
-        fx, fz = self.mass * ax, self.mass * (az + self.gravity)
-        collective = torch.hypot(fx, fz)
-        err = torch.remainder(torch.atan2(fx, fz) - x[..., 2] + math.pi, 2 * math.pi) - math.pi
-        diff = (k_th * err - k_om * x[..., 5]) / self.torque_gain
-        u = torch.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], -1)
+        u = self.cascade_thrusts(ax, az, x[..., 2], x[..., 5], torch)
         return u.clamp(self.thrust_min, self.thrust_max)
+
+    def cascade_thrusts(self, ax, az, theta, omega, xp=torch):
+        """The rotor thrusts ``[..., 2]`` (not clipped) by which the cascade asks for the
+        acceleration ``(ax, az)``: the thrust vector ``m (a + g e_z)`` sets the collective thrust
+        and the pitch ``theta_d = atan2(F_x, F_z)``, and the attitude loop asks for ``theta'' =
+        k_theta (theta_d - theta) - k_omega omega`` (``HOVER_GAINS["attitude"]``) through the
+        thrust difference. ``xp`` is ``torch`` or ``numpy``, for tensors or arrays; the hover
+        stabiliser and the goal task's greedy agent share it."""
+        k_th, k_om = HOVER_GAINS["attitude"]
+        fx, fz = self.mass * ax, self.mass * (az + self.gravity)
+        collective = xp.hypot(fx, fz)
+        err = xp.remainder(xp.arctan2(fx, fz) - theta + math.pi, 2 * math.pi) - math.pi
+        diff = (k_th * err - k_om * omega) / self.torque_gain
+        return xp.stack([0.5 * (collective - diff), 0.5 * (collective + diff)], -1)
 
     def target_columns(self, s, ops):
         dx, dz = s[0] - self.obstacle[0], s[1] - self.obstacle[1]

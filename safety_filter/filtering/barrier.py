@@ -126,7 +126,7 @@ class BarrierMode:
             x_rows = states[rows].to(torch.float32)
             act = torch.empty((rows.numel(), a.shape[1]), dtype=torch.float32, device=a.device)
             if fresh.any():
-                act[fresh] = self._action_of_gradient(x_rows[fresh], grad[rows[fresh]],
+                act[fresh] = self._policy_action(x_rows[fresh], grad[rows[fresh]],
                                                       v_now[rows[fresh]])
             if (~fresh).any():
                 act[~fresh] = self.safe_action(states[rows[~fresh]], tau[~fresh])

@@ -95,7 +95,7 @@ class Lookahead:
         t = torch.as_tensor(tau, device=x.device).to(torch.float32)
         with torch.no_grad():
             value, grad = self.value_function.value_and_gradient(x, t)
-        action = self._action_of_gradient(x, grad, value)
+        action = self._policy_action(x, grad, value)
         if self.backup == "robust":
             action = self.robust_step(states, action, tau)
         return action, grad
@@ -131,7 +131,7 @@ class Lookahead:
         best = vals.argmax(0) if self.system.mode == "avoid" else vals.argmin(0)
         return torch.stack(cands, 0)[best, torch.arange(r, device=action.device)]
 
-    def _action_of_gradient(self, x: torch.Tensor, grad: torch.Tensor, value: torch.Tensor
+    def _policy_action(self, x: torch.Tensor, grad: torch.Tensor, value: torch.Tensor
                             ) -> torch.Tensor:
         """The value policy's action (:meth:`~hj_envs.system.ControlAffineSystem.policy_control`)
         for float32 states ``[B, n]``, ``grad V [B, n]`` and ``V [B]``."""
