@@ -206,7 +206,7 @@ def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
     refine(vf, evaluate, tmp_path / "run", cfg, max_rounds=1)
     state_path = tmp_path / "run" / "refine_state.json"
     st = json.loads(state_path.read_text())
-    for k in ("boundary_weight", "failure_weight", "keep_rounds"):
+    for k in ("boundary_weight", "failure_weight", "keep_rounds", "failure_pool", "anchor_weight"):
         st["config"].pop(k)
     state_path.write_text(json.dumps(st))
     res = refine(vf, evaluate, tmp_path / "run", cfg, resume=True)
@@ -215,3 +215,88 @@ def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
         refine(vf, evaluate, tmp_path / "run", RefineConfig(**{**cfg.to_dict(),
                                                               "failure_weight": 1.0}),
                resume=True)
+
+
+def _synthetic(fail_rounds: tuple[int, ...]):
+    """An evaluator that reports failed rollouts from ``(0.5, 0.5)`` in ``fail_rounds`` only
+    (cost -1 at tau = T) and sound rows elsewhere with cost 0.2, whatever the model."""
+    def evaluate(vf, r):
+        g = torch.Generator().manual_seed(100 + r)
+        sound = vf.system.sample_domain(64, g) * 0.3 - 0.5
+        rows = [sound]
+        costs = [torch.full((64,), 0.2)]
+        if r in fail_rounds:
+            rows.append(torch.tensor([[0.5, 0.5]]).repeat(16, 1))
+            costs.append(torch.full((16,), -1.0))
+        x = torch.cat(rows)
+        fails = x[64:]
+        return RoundEvaluation(0.0, True, 0.5, 0.5, fails, torch.zeros(0, 2), x,
+                               torch.full((x.shape[0],), 1.0), torch.cat(costs))
+    return evaluate
+
+
+def _value_at(vf, x):
+    with torch.no_grad():
+        return vf.value(x, torch.full((x.shape[0],), 1.0))
+
+
+def test_failure_pool_keeps_a_failure_seen_once(tmp_path):
+    from training.io import load_value_function
+
+    x_f = torch.tensor([[0.5, 0.5]])
+    out = {}
+    for cap in (0, 100):
+        vf, _ = _tiny(tmp_path)
+        cfg = RefineConfig(rounds=3, steps_per_round=40, points=200, focus_points=0,
+                           band_points=0, supervision_points=64, failure_weight=1.0,
+                           failure_pool=cap, lr=2e-3, patience=5, threads=1, progress=False)
+        start = float(_value_at(vf, x_f))
+        refine(vf, _synthetic((0,)), tmp_path / f"run{cap}", cfg)
+        cur = load_value_function(tmp_path / f"run{cap}" / "current")
+        out[cap] = float(_value_at(cur, x_f))
+    assert start > -1.0  # the failed row asks for V <= -1 there
+    # with the pool, rounds 1 and 2 still train on round 0's failure; without it only round 0 does
+    assert out[100] < out[0]
+    import safetensors.torch
+    kept = safetensors.torch.load_file(str(tmp_path / "run100" / "failure_pool.safetensors"))
+    assert kept["x"].shape == (16, 2) and torch.equal(kept["x"], x_f.repeat(16, 1))
+    assert (kept["cost"] == -1.0).all()
+    assert not (tmp_path / "run0" / "failure_pool.safetensors").exists()
+
+
+def test_anchor_keeps_the_round_close_to_its_start(tmp_path):
+    x = SingleIntegrator(dim=2, mode="avoid").sample_domain(4000, torch.Generator().manual_seed(5))
+    moved = {}
+    for w in (0.0, 20.0):
+        vf, _ = _tiny(tmp_path)
+        v0 = _value_at(vf, x)
+        cfg = RefineConfig(rounds=1, steps_per_round=60, points=300, focus_points=50,
+                           band_points=0, supervision_points=64, failure_weight=1.0,
+                           anchor_weight=w, lr=2e-3, patience=5, threads=1, progress=False)
+        refine(vf, _synthetic((0, 1)), tmp_path / f"a{w}", cfg, max_rounds=1)
+        from training.io import load_value_function
+        cur = load_value_function(tmp_path / f"a{w}" / "current")
+        moved[w] = float((_value_at(cur, x) - v0).abs().mean())
+    assert moved[0.0] > 0.01  # the round does move the model
+    assert moved[20.0] < 0.5 * moved[0.0]
+
+
+def test_terminal_loss_is_kept_when_the_supervision_is_on(tmp_path):
+    """The vanilla form's ``|V(x, 0) - l(x)|`` term stays in the loss beside the rollout term."""
+    from training.io import load_value_function
+
+    system = SingleIntegrator(dim=2, mode="avoid")
+    x = system.sample_domain(2000, torch.Generator().manual_seed(6))
+    err = {}
+    for w in (0.0, 5.0):
+        vf = random_value_function(system, width=16, depth=1, seed=2, parameterization="vanilla",
+                                   omega_0=10.0, output_scale=0.3)
+        cfg = RefineConfig(rounds=1, steps_per_round=80, points=300, focus_points=0,
+                           band_points=0, supervision_points=64, boundary_weight=w, lr=2e-3,
+                           patience=5, threads=1, progress=False)
+        refine(vf, _synthetic((0,)), tmp_path / f"t{w}", cfg, max_rounds=1)
+        cur = load_value_function(tmp_path / f"t{w}" / "current")
+        with torch.no_grad():
+            v0 = cur.value(x, torch.zeros(x.shape[0]))
+        err[w] = float((v0 - system.target(x)).abs().mean())
+    assert err[5.0] < 0.7 * err[0.0]

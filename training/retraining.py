@@ -25,7 +25,13 @@ Each round has two halves:
    rollout says the induced policy fails from there, so ``V`` is pulled to ``J``'s side of
    failure (which is what the verification will find). Sound bound rows are kept across rounds
    (the bound holds whatever policy produced it, up to ``supervision_pool`` rows);
-   failed-rollout rows only from the latest round, since they describe that round's policy.
+   failed-rollout rows only from the latest round, since they describe that round's policy
+   (``failure_pool > 0`` keeps that many across rounds instead, newest first: a rare failure
+   seen once then stays in the loss after the next round's probes miss it). With
+   ``anchor_weight = w_a > 0`` the loss also has ``w_a * mean |V(x, tau) - V_0(x, tau)|`` over
+   the uniform points, ``V_0`` the model at the round's start: the round then moves ``V``
+   where the failures and the residual ask and little elsewhere, so fixing one corner does not
+   redraw the policy everywhere.
 
 The loop keeps the model with the largest certified volume (``best/model.json``), never a worse
 one, and stops when the certified volume has not grown for ``patience`` rounds or after
@@ -42,6 +48,7 @@ is passed in. Shapes: states ``[B, n]``, times and values ``[B]``.
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import math
 import os
@@ -85,6 +92,10 @@ class RefineConfig:
             mean over sound rows plus ``w_f`` times the mean over failed-rollout rows, half of
             ``supervision_points`` drawn from each.
         supervision_pool: most sound rollout rows kept across rounds (newest first).
+        failure_pool: most failed-rollout rows kept across rounds (newest first); 0: only the
+            latest round's.
+        anchor_weight: ``w_a``, weight of the pull towards the round's starting model on the
+            uniform points (0: off).
         boundary_weight: weight of the terminal loss ``mean |V(x, 0) - l(x)|`` on a quarter of the
             uniform points, for the ``vanilla`` and ``residual`` forms (``exact`` has it built in).
         patience: rounds without growth of the certified volume before the loop stops.
@@ -105,6 +116,8 @@ class RefineConfig:
     supervision_weight: float = 1.0
     failure_weight: float | None = None
     supervision_pool: int = 400_000
+    failure_pool: int = 0
+    anchor_weight: float = 0.0
     boundary_weight: float = 1.0
     patience: int = 2
     min_gain: float = 0.0
@@ -116,7 +129,7 @@ class RefineConfig:
 
     def __post_init__(self) -> None:
         for name in ("rounds", "steps_per_round", "points", "focus_points", "band_points",
-                     "supervision_points", "supervision_pool", "patience"):
+                     "supervision_points", "supervision_pool", "failure_pool", "patience"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"RefineConfig.{name} must be an integer >= 0, got {v!r}")
@@ -133,7 +146,7 @@ class RefineConfig:
                 math.isfinite(self.failure_weight) and self.failure_weight >= 0):
             raise ValueError("RefineConfig.failure_weight must be None or a finite number >= 0, "
                              f"got {self.failure_weight!r}")
-        for name in ("supervision_weight", "min_gain", "boundary_weight"):
+        for name in ("supervision_weight", "min_gain", "boundary_weight", "anchor_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -256,8 +269,11 @@ def _check_evaluation(ev: RoundEvaluation, n: int) -> None:
 
 
 def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, config: RefineConfig,
-                 r: int, bar) -> dict:
-    """One round's Adam steps (module docstring); returns the mean losses of its last tenth."""
+                 r: int, bar, failed: _Pool | None = None) -> dict:
+    """One round's Adam steps (module docstring); returns the mean losses of its last tenth.
+
+    ``failed``: the failed-rollout rows kept across rounds (``config.failure_pool > 0``), which
+    then replace the latest round's."""
     system = vf.system
     T = float(system.horizon)
     g = torch.Generator().manual_seed((int(config.seed) * 1_000_003 + 7919 * (r + 1)) % 2**63)
@@ -269,6 +285,13 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
     fail_rows = ~_succeeded(system.mode, ev.supervision_cost)
     fx, ft, fc = (ev.supervision_x[fail_rows].float(), ev.supervision_tau[fail_rows].float(),
                   ev.supervision_cost[fail_rows].float())
+    if failed is not None:
+        fx, ft, fc = failed.x, failed.tau, failed.cost
+    anchor = None
+    if config.anchor_weight > 0:
+        anchor = copy.deepcopy(vf)
+        for q in anchor.net.parameters():
+            q.requires_grad_(False)
     pooled = config.failure_weight is None
     if pooled:  # one pool of sound and failed rows (the balanced loss draws from each apart)
         sup_x = torch.cat([pool.x, fx])
@@ -294,6 +317,11 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
         v, gx, gt = vf.value_gradient_dtau(x.to(device), tau.to(device))
         pde = reduce(hjb_residual(system, x.to(device), v, gx, gt), config.loss_norm)
         loss = pde
+        if anchor is not None:
+            n_u = xs[0].shape[0]
+            with torch.no_grad():
+                v_ref = anchor.value(x[:n_u].to(device), tau[:n_u].to(device))
+            loss = loss + config.anchor_weight * reduce(v[:n_u] - v_ref, config.loss_norm)
         if vf.parameterization not in TERMINAL_BUILT_IN:  # V(x, 0) = l(x) is not built in
             x0 = xs[0][: max(1, config.points // 4)]
             v0 = vf.value(x0.to(device), torch.zeros(x0.shape[0], device=device), grad=True)
@@ -304,7 +332,7 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
             idx = torch.randint(sup_x.shape[0], (n_sup,), generator=g)
             vs = vf.value(sup_x[idx].to(device), sup_t[idx].to(device), grad=True)
             sup = rollout_bound_loss(system.mode, vs, sup_c[idx].to(device), config.loss_norm)
-            loss = pde + config.supervision_weight * sup
+            loss = loss + config.supervision_weight * sup
         elif n_sup:  # balanced: half the rows from each class, one mean per class
             sup = torch.zeros((), device=device)
             for (px, pt, pc), w in (((pool.x, pool.tau, pool.cost), config.supervision_weight),
@@ -315,7 +343,7 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
                 vs = vf.value(px[idx].to(device), pt[idx].to(device), grad=True)
                 sup = sup + w * rollout_bound_loss(system.mode, vs, pc[idx].to(device),
                                                    config.loss_norm)
-            loss = pde + sup
+            loss = loss + sup
         if not torch.isfinite(loss):
             raise FloatingPointError(f"refinement round {r}: non-finite loss at step {step}")
         optim.zero_grad(set_to_none=True)
@@ -387,6 +415,7 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
     best = {"round": -1, "certified_volume": -1.0}
     start, stopped = 0, None
     pool = _Pool(system.state_dim, config.supervision_pool)
+    failed = _Pool(system.state_dim, config.failure_pool) if config.failure_pool else None
     if state_path.exists():
         if not resume:
             raise ValueError(f"{out} already holds a refinement run; pass resume=True (--resume) "
@@ -394,7 +423,8 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
         st = json.loads(state_path.read_text())
         want = config.to_dict()
         # fields added later: what runs written before them did
-        had = {"boundary_weight": 0.0, "failure_weight": None, **st["config"]}
+        had = {"boundary_weight": 0.0, "failure_weight": None, "failure_pool": 0,
+               "anchor_weight": 0.0, **st["config"]}
         ignore = set(RefineConfig.NON_SEMANTIC)
         if vf.parameterization in TERMINAL_BUILT_IN:
             ignore.add("boundary_weight")  # the exact and tube forms have no terminal loss
@@ -411,6 +441,8 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
         vf.net.load_state_dict(cur.net.state_dict())
         if (out / "pool.safetensors").exists():
             pool.load(out / "pool.safetensors")
+        if failed is not None and (out / "failure_pool.safetensors").exists():
+            failed.load(out / "failure_pool.safetensors")
     limit = config.rounds if max_rounds is None else min(config.rounds, int(max_rounds))
     # rounds without growth since the best one (the round about to be evaluated is counted there)
     stall = sum(1 for h in history if best["round"] < h["round"] < start)
@@ -457,12 +489,17 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
             sound = _succeeded(system.mode, ev.supervision_cost)
             pool.add(ev.supervision_x[sound], ev.supervision_tau[sound],
                      ev.supervision_cost[sound])
+            if failed is not None:
+                failed.add(ev.supervision_x[~sound], ev.supervision_tau[~sound],
+                           ev.supervision_cost[~sound])
             t1 = time.perf_counter()
-            losses = _train_round(vf, ev, pool, config, r, bar)
+            losses = _train_round(vf, ev, pool, config, r, bar, failed)
             history[-1] = {**history[-1], "train_losses": losses,
                            "train_s": time.perf_counter() - t1}
             save_value_function(vf, out / "current", metadata={"refine": {"round": r + 1}})
             pool.save(out / "pool.safetensors")
+            if failed is not None:
+                failed.save(out / "failure_pool.safetensors")
             atomic_write_json(state_path, _state(config, history, best, r + 1, None, spec))
             r += 1
     best_vf = load_value_function(out / "best", system=system, device=vf.device, dtype=vf.dtype)

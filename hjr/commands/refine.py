@@ -32,7 +32,7 @@ __all__ = ["register"]
 
 _CONFIG_ARGS = ("rounds", "steps_per_round", "lr", "lr_decay", "points", "focus_points",
                 "focus_scale", "band_points", "supervision_points", "supervision_weight",
-                "failure_weight", "patience", "seed", "threads")
+                "failure_weight", "failure_pool", "anchor_weight", "patience", "seed", "threads")
 
 
 def _table(history: list[dict]) -> str:
@@ -57,6 +57,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             raise CLIError(f"--{name.replace('_', '-')} must be in (0, 1), got {v:g}")
     if args.probes < 2:
         raise CLIError(f"--probes must be >= 2, got {args.probes}")
+    if not 0 <= args.band_probe_share < 1:
+        raise CLIError(f"--band-probe-share must be in [0, 1), got {args.band_probe_share:g}")
     key = None
     if args.sign:
         from safety_filter.trust.signing import load_private_key
@@ -77,7 +79,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
 
     rollout = RolloutConfig(dt=args.dt, integrator=args.integrator, domain_exit=args.domain_exit)
     evaluate = scenario_evaluator(epsilon=args.round_epsilon, beta=args.round_beta,
-                                  probes=args.probes, seed=args.seed, rollout_config=rollout)
+                                  probes=args.probes, seed=args.seed, rollout_config=rollout,
+                                  band_probe_share=args.band_probe_share)
     try:
         res = refine(vf, evaluate, args.out, config, resume=args.resume,
                      max_rounds=args.max_rounds)
@@ -157,9 +160,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--failure-weight", type=float, default=None,
                    help="class-balanced rollout loss: weight of the failed-rollout rows "
                         "(default: one mean over all rows)")
+    p.add_argument("--failure-pool", type=int, default=d.failure_pool, metavar="ROWS",
+                   help="failed-rollout rows kept across rounds (0: the latest round's only)")
+    p.add_argument("--anchor-weight", type=float, default=d.anchor_weight,
+                   help="weight of the pull towards each round's starting model (0: off)")
     p.add_argument("--patience", type=int, default=d.patience,
                    help="rounds without growth of the certified volume before stopping")
     p.add_argument("--probes", type=int, default=20000, help="states rolled out per round")
+    p.add_argument("--band-probe-share", type=float, default=0.0, metavar="S",
+                   help="share of the probes drawn just inside the verified level, where the "
+                        "failures that set the next level lie (0)")
     p.add_argument("--round-epsilon", type=float, default=1e-3,
                    help="violation level of the per-round verification (1e-3)")
     p.add_argument("--round-beta", type=float, default=1e-6,
