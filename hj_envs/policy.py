@@ -48,6 +48,9 @@ class StabilisedPolicy:
     #: no gate); a system with a stabiliser sets both with :meth:`_setup_nominal`
     nominal_level: float | None = None
     nominal_rate: float | None = None
+    #: parameters that set only the policy (a system's stabiliser and its gate): two systems that
+    #: differ in these have the same value function (``same_dynamics_as``)
+    POLICY_PARAMS: tuple[str, ...] = ("nominal_level", "nominal_rate", "nominal_gain")
 
     def _setup_nominal(self, level: float | None, rate: float | None,
                        level_max: float = math.inf) -> None:

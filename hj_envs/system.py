@@ -441,6 +441,16 @@ class ControlAffineSystem(StabilisedPolicy):
     def same_as(self, other: ControlAffineSystem) -> bool:
         return canonical(self.spec()) == canonical(other.spec())
 
+    def same_dynamics_as(self, other: ControlAffineSystem) -> bool:
+        """The same system but for :attr:`POLICY_PARAMS` (which set only the value-induced
+        policy, not ``f``, ``G``, ``l``, the domain or the horizon): a grid solved for one is the
+        ground truth of the other."""
+        def strip(spec: dict) -> dict:
+            params = {k: v for k, v in spec.get("params", {}).items()
+                      if k not in self.POLICY_PARAMS}
+            return canonical({**spec, "params": params})
+        return strip(self.spec()) == strip(other.spec())
+
     def describe(self) -> str:
         return (
             f"{self.name} ({self.mode}), n={self.state_dim} {self.state_names}, "

@@ -165,3 +165,51 @@ def test_vectorised_and_looped_evaluation_agree(mode):
     v_loop, g_loop = vf.value_and_gradient(x, tau)
     assert torch.allclose(v_vec, v_loop, atol=1e-12) and torch.allclose(g_vec, g_loop, atol=1e-10)
     assert torch.equal(vf.value(x, tau), v_loop)
+
+
+def _legacy_cartpole_grid(tmp_path, drop: tuple[str, ...]):
+    """A small cart-pole grid saved as a file written before the parameters ``drop`` existed:
+    the stored spec lacks them and the stored sha256 is over that spec."""
+    import json
+
+    from hj_envs.ground_truth.grid_value import _hash
+    from hj_envs.systems import CartPole
+
+    rng = np.random.default_rng(4)
+    vf = GridValueFunction(CartPole(), rng.normal(size=(2, 3, 3, 3, 3)).astype(np.float32),
+                           [0.0, 1.5])
+    vf.save(tmp_path / "old.npz")
+    js = tmp_path / "old.json"
+    meta = json.loads(js.read_text())
+    for k in drop:
+        meta["system"]["params"].pop(k)
+    meta["sha256"] = _hash(vf.values, {**vf._meta_for_hash(), "system": meta["system"]})
+    js.write_text(json.dumps(meta))
+    return vf, meta["sha256"]
+
+
+def test_a_grid_written_before_the_policy_parameters_loads(tmp_path):
+    """A grid's values do not depend on the policy's parameters: an older file loads with what
+    the parameters meant then (``LEGACY_PARAMS``), keeps its sha256, and serves as the ground
+    truth of a system that differs only in its stabiliser; other dynamics are refused."""
+    from hj_envs.systems import CartPole
+    from hj_envs.systems.cartpole import LQR_GAIN
+
+    vf, sha = _legacy_cartpole_grid(tmp_path, ("nominal_gain",))
+    gt = load_ground_truth(tmp_path / "old.npz")
+    assert gt.sha256() == sha and gt.system.nominal_gain == LQR_GAIN
+    assert gt.system.same_dynamics_as(CartPole()) and not gt.system.same_as(CartPole())
+    mine = CartPole(nominal_rate=10.0)
+    gt2 = load_ground_truth(tmp_path / "old.npz", system=mine)
+    assert gt2.system is mine and gt2.sha256() == sha
+    x = torch.tensor([[0.2, -0.3, 0.05, 0.4]], dtype=torch.float64)
+    assert torch.equal(gt2.value(x, 1.5), gt.value(x, 1.5))
+    with pytest.raises(ValueError, match="was solved for"):
+        load_ground_truth(tmp_path / "old.npz", system=CartPole(force_max=9.0))
+    _, sha0 = _legacy_cartpole_grid(tmp_path, ("nominal_gain", "nominal_level", "nominal_rate"))
+    gt0 = load_ground_truth(tmp_path / "old.npz")
+    assert gt0.sha256() == sha0 and gt0.system.nominal_level is None  # no stabiliser then
+    js = tmp_path / "old.json"
+    js.write_text(js.read_text().replace('"force_max": 10.0', '"force_max": 10.5'))
+    with pytest.raises(ValueError, match="sha256 mismatch"):
+        load_ground_truth(tmp_path / "old.npz")

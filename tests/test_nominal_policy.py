@@ -11,14 +11,14 @@ import torch
 
 from hj_envs.integrators import step_tensor
 from hj_envs.systems import CartPole, Dubins3D, PlanarQuadrotor, system_from_spec
-from hj_envs.systems.cartpole import LQR_GAIN
+from hj_envs.systems.cartpole import NOMINAL_GAIN
 from hj_envs.value import AnalyticValueFunction
 from safety_filter.filtering.core import SafetyFilter
 from safety_filter.verification.rollout import RolloutConfig, rollout
 
 
 def _lqr(x: torch.Tensor) -> torch.Tensor:
-    return (-(x @ torch.tensor(LQR_GAIN, dtype=x.dtype))).clamp(-10.0, 10.0)[:, None]
+    return (-(x @ torch.tensor(NOMINAL_GAIN, dtype=x.dtype))).clamp(-10.0, 10.0)[:, None]
 
 
 def _cart_states(n: int, seed: int = 0) -> torch.Tensor:
@@ -77,9 +77,10 @@ def test_cartpole_lqr_balances_and_stays_within_the_force_bound():
     x = _cart_states(500)
     u = system.nominal_control(x)
     assert u.shape == (500, 1) and bool(system.control_set.contains(u).all())
-    # from a small tilt, the pole balances and the cart returns for 5 s (no failure)
+    # from a small tilt, the pole balances and the cart returns (no failure in 10 s; the gain
+    # weighs the cart's position lightly, so the return takes seconds: time constant ~3 s)
     x = torch.tensor([[0.3, 0.0, 0.08, 0.0], [-0.5, 0.2, -0.06, 0.3]], dtype=torch.float64)
-    for _ in range(2000):
+    for _ in range(4000):
         x = step_tensor(system, x, system.nominal_control(x), 0.0025, "euler")
         assert bool((system.target(x) > 0).all())
     assert float(x.abs().max()) < 0.05
@@ -115,6 +116,33 @@ def test_level_is_a_recorded_parameter():
                                                                  system.nominal_rate)
     assert (CartPole().nominal_level, CartPole().nominal_rate) == (0.05, 50.0)
     assert (PlanarQuadrotor().nominal_level, PlanarQuadrotor().nominal_rate) == (0.05, 20.0)
+
+
+def test_cartpole_gain_is_a_policy_parameter_with_a_legacy_value(tmp_path):
+    from hj_envs.systems.cartpole import LQR_GAIN
+    from training import random_value_function
+    from training.io import load_value_function, save_value_function
+
+    gain = (-1.0, -2.0, -30.0, -8.0)
+    system = CartPole(nominal_gain=gain)
+    x = torch.tensor([[0.1, -0.2, 0.03, 0.4]])
+    expect = -(0.1 * -1.0 - 0.2 * -2.0 + 0.03 * -30.0 + 0.4 * -8.0)
+    assert float(system.nominal_control(x)) == pytest.approx(expect, rel=1e-6)
+    assert system_from_spec(system.spec()).nominal_gain == gain
+    assert CartPole().nominal_gain == NOMINAL_GAIN != LQR_GAIN
+    spec = CartPole().spec()
+    spec["params"].pop("nominal_gain")  # a file from before the gain was a parameter
+    assert system_from_spec(spec).nominal_gain == LQR_GAIN
+    assert system.same_dynamics_as(CartPole()) and not system.same_as(CartPole())
+    assert not system.same_dynamics_as(CartPole(force_max=8.0))
+    with pytest.raises(ValueError, match="nominal_gain"):
+        CartPole(nominal_gain=(1.0, 2.0, 3.0))
+    # a network loads with another stabiliser (its values do not depend on it), not other dynamics
+    vf = random_value_function(CartPole(), width=8, depth=1, seed=0)
+    save_value_function(vf, tmp_path / "m")
+    assert load_value_function(tmp_path / "m", system=system).system.nominal_gain == gain
+    with pytest.raises(ValueError, match="checkpoint is for system"):
+        load_value_function(tmp_path / "m", system=CartPole(force_max=8.0))
 
 
 def _margin_value(system):

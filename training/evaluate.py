@@ -52,7 +52,7 @@ def ground_truth(system: ControlAffineSystem, grid_points: int = 101,
     path = Path(cache_dir) / f"{name}.npz"
     if path.exists():
         gt = load_ground_truth(path)
-        if gt.system.same_as(system):
+        if gt.system.same_dynamics_as(system):
             return gt
     gt = solve(system, grid_points=grid_points, times=11)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         from hj_envs.ground_truth import load_ground_truth
 
         truth = load_ground_truth(args.truth)
-        if not truth.system.same_as(vf.system):
+        if not truth.system.same_dynamics_as(vf.system):
             p.error(f"--truth {args.truth} is for {truth.system.spec()}, the model for "
                     f"{vf.system.spec()}")
     elif args.layouts:

@@ -105,7 +105,7 @@ def _resolve_system(meta: dict, where: Path, system: ControlAffineSystem | str |
         if not isinstance(system, ControlAffineSystem):
             raise TypeError(f"system must be a ControlAffineSystem or registry name, got "
                             f"{type(system).__name__}")
-        if not spec_equal(system.spec(), spec):
+        if not spec_equal(system.spec(), spec) and not _same_dynamics(system, spec):
             raise ValueError(
                 f"{where}: checkpoint is for system {spec.get('name')!r} ({spec.get('mode')}) "
                 f"with params {spec.get('params')}, but the caller named {system.name!r} "
@@ -116,6 +116,18 @@ def _resolve_system(meta: dict, where: Path, system: ControlAffineSystem | str |
     except ValueError as e:
         raise ValueError(f"{where}: cannot rebuild its system ({e}); pass system=... "
                          "(a user-defined system object)") from None
+
+
+def _same_dynamics(system: ControlAffineSystem, spec: dict) -> bool:
+    """``system`` differs from the stored ``spec`` only in its policy's parameters
+    (:attr:`~hj_envs.policy.StabilisedPolicy.POLICY_PARAMS`): the network's values are the same,
+    and the caller chooses the stabiliser the value policy hands over to."""
+    from hj_envs.systems import system_from_spec
+
+    try:
+        return system_from_spec(spec).same_dynamics_as(system)
+    except ValueError:
+        return False
 
 
 def spec_equal(a: dict, b: dict) -> bool:

@@ -57,13 +57,15 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import safetensors.torch
 import torch
 
 from hj_envs.cpu import use_threads
-from hj_envs.fileio import atomic_write_bytes, atomic_write_json
+from hj_envs.fileio import atomic_write_json
 from training.io import load_value_function, save_value_function
 from training.losses import hjb_residual, reduce, rollout_bound_loss
+from training.rollout_rows import Pool as _Pool
+from training.rollout_rows import jitter as _jitter
+from training.rollout_rows import succeeded as _succeeded
 from training.value_function import TERMINAL_BUILT_IN, NeuralValueFunction
 
 __all__ = ["RefineConfig", "RefineResult", "RoundEvaluation", "refine"]
@@ -208,46 +210,6 @@ class RefineResult:
     @property
     def model_path(self) -> Path:
         return self.out_dir / "best" / "model.json"
-
-
-def _succeeded(mode: str, cost: torch.Tensor) -> torch.Tensor:
-    return cost > 0 if mode == "avoid" else cost <= 0
-
-
-def _jitter(states: torch.Tensor, n: int, scale: float, system, g: torch.Generator
-            ) -> torch.Tensor:
-    """``n`` states: rows of ``states`` drawn with replacement plus normal noise of standard
-    deviation ``scale`` times each domain width, clamped into the domain (periodic dims wrapped)."""
-    lo, hi = (t.to(states.dtype) for t in system.domain)
-    idx = torch.randint(states.shape[0], (n,), generator=g)
-    noise = torch.randn(n, states.shape[1], generator=g, dtype=states.dtype)
-    x = states[idx] + noise * scale * (hi - lo)
-    x = system.wrap(x)
-    return torch.maximum(torch.minimum(x, hi), lo)
-
-
-class _Pool:
-    """Sound rollout rows kept across rounds, newest first, at most ``cap`` rows."""
-
-    def __init__(self, n: int, cap: int):
-        self.cap = cap
-        self.x = torch.zeros(0, n)
-        self.tau = torch.zeros(0)
-        self.cost = torch.zeros(0)
-
-    def add(self, x: torch.Tensor, tau: torch.Tensor, cost: torch.Tensor) -> None:
-        self.x = torch.cat([x.float(), self.x])[: self.cap]
-        self.tau = torch.cat([tau.float(), self.tau])[: self.cap]
-        self.cost = torch.cat([cost.float(), self.cost])[: self.cap]
-
-    def save(self, path: Path) -> None:
-        atomic_write_bytes(path, safetensors.torch.save({"x": self.x.contiguous(),
-                                                         "tau": self.tau.contiguous(),
-                                                         "cost": self.cost.contiguous()}))
-
-    def load(self, path: Path) -> None:
-        d = safetensors.torch.load_file(str(path))
-        self.x, self.tau, self.cost = d["x"], d["tau"], d["cost"]
 
 
 def _check_evaluation(ev: RoundEvaluation, n: int) -> None:

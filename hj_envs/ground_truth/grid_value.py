@@ -276,10 +276,7 @@ class GridValueFunction(ValueFunction):
     def sha256(self) -> str:
         """sha256 over the float32 values (C order) and the canonical grid/system metadata."""
         if self._sha256 is None:
-            h = hashlib.sha256()
-            h.update(np.ascontiguousarray(self.values, dtype="<f4").tobytes())
-            h.update(json.dumps(_canon(self._meta_for_hash()), sort_keys=True).encode())
-            self._sha256 = h.hexdigest()
+            self._sha256 = _hash(self.values, self._meta_for_hash())
         return self._sha256
 
     def fingerprint(self) -> dict:
@@ -327,6 +324,13 @@ def _paths(path: str | os.PathLike) -> tuple[Path, Path]:
     return p, p.with_suffix(".json")
 
 
+def _hash(values: np.ndarray, meta: dict) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(values, dtype="<f4").tobytes())
+    h.update(json.dumps(_canon(meta), sort_keys=True).encode())
+    return h.hexdigest()
+
+
 def load_ground_truth(
     path: str | os.PathLike, system: ControlAffineSystem | None = None
 ) -> GridValueFunction:
@@ -353,11 +357,19 @@ def load_ground_truth(
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{js}: unsupported schema_version {meta.get('schema_version')!r}, "
                          f"expected {SCHEMA_VERSION}")
+    stored = system_from_spec(meta["system"]) if system is None else None
     if system is not None:  # compare specs directly: a user's own system need not be registered
         if _canon(system.spec()) != _canon(meta["system"]):
-            raise ValueError(f"{npz} was solved for {meta['system']}, not {system.spec()}")
+            # a grid does not depend on the policy's parameters (POLICY_PARAMS): the caller's
+            # system with its own stabiliser may use a grid solved for the same dynamics
+            try:
+                stored = system_from_spec(meta["system"])
+            except ValueError:
+                stored = None
+            if stored is None or not stored.same_dynamics_as(system):
+                raise ValueError(f"{npz} was solved for {meta['system']}, not {system.spec()}")
     else:
-        system = system_from_spec(meta["system"])
+        system = stored
     with np.load(npz, allow_pickle=False) as data:
         values, taus = data["values"], data["taus"]
     grid = meta["grid"]
@@ -366,7 +378,12 @@ def load_ground_truth(
                           "sha256")}
     vf = GridValueFunction(system, values, taus, periodic_dims=grid["periodic_dims"],
                            low=grid["low"], high=grid["high"], metadata=other)
-    if vf.sha256() != meta.get("sha256"):
-        raise ValueError(f"{npz}: sha256 mismatch (file {vf.sha256()[:12]}..., metadata "
+    # the file's identity is the hash over what it stores: a system rebuilt from an older spec
+    # (parameters added since take their LEGACY_PARAMS values) or the caller's system with other
+    # policy parameters keeps the file's sha256, checked against the stored spec
+    sha = _hash(vf.values, {**vf._meta_for_hash(), "system": meta["system"]})
+    if sha != meta.get("sha256"):
+        raise ValueError(f"{npz}: sha256 mismatch (file {sha[:12]}..., metadata "
                          f"{str(meta.get('sha256'))[:12]}...): the data or metadata were altered")
+    vf._sha256 = sha
     return vf

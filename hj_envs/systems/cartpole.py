@@ -86,13 +86,21 @@ import math
 from hj_envs.sets import Box
 from hj_envs.system import ControlAffineSystem
 
-__all__ = ["CartPole", "LQR_GAIN", "NOMINAL_LEVEL", "NOMINAL_RATE", "THETA_THRESHOLD"]
+__all__ = ["CartPole", "LQR_GAIN", "NOMINAL_GAIN", "NOMINAL_LEVEL", "NOMINAL_RATE",
+           "THETA_THRESHOLD"]
 
 #: Gymnasium's pole-angle failure threshold, 12 degrees in radians (``12 * 2 * pi / 360``)
 THETA_THRESHOLD = 12 * 2 * math.pi / 360
 #: the stabiliser's gain ``K`` on ``(x, x_dot, theta, theta_dot)``: ``F = -K x``, saturated at
 #: ``+-force_max`` (an LQR of the upright linearisation with Gymnasium's parameters)
 LQR_GAIN = (-10.0, -12.138, -78.073, -18.677)
+#: the value policy's stabiliser gain (default of :attr:`CartPole.nominal_gain`): the LQR of the
+#: same linearisation with ``Q = diag(1, 10, 10, 10)``, ``R = 0.1``. It weighs the velocities
+#: more and the cart's position less than :data:`LQR_GAIN` (the task's tracker), so it brakes a
+#: cart running at the track's end hard enough while the pole swings back. On 40,000 states of a
+#: refined network's set ``{V > 0.06}`` it cut the policy's failures from 12 to 4 and the largest
+#: failing value from 0.488 to 0.162 (``docs/classics.md``)
+NOMINAL_GAIN = (-3.162, -12.185, -85.881, -24.215)
 #: the defaults of :attr:`~CartPole.nominal_level` and :attr:`~CartPole.nominal_rate`: the value
 #: policy is the LQR above the level while it passes the gate (:mod:`hj_envs.policy`)
 NOMINAL_LEVEL, NOMINAL_RATE = 0.05, 50.0
@@ -104,6 +112,9 @@ class CartPole(ControlAffineSystem):
     ``theta_threshold`` of upright and the cart within ``x_threshold`` of the centre."""
 
     name = "cartpole"
+    #: what files written before a parameter existed meant: no stabiliser before the policy had
+    #: one, and the tracker's gain before :attr:`nominal_gain` was a parameter
+    LEGACY_PARAMS = {"nominal_level": None, "nominal_rate": None, "nominal_gain": LQR_GAIN}
     state_names = ("x", "x_dot", "theta", "theta_dot")
     control_names = ("force",)
 
@@ -123,6 +134,7 @@ class CartPole(ControlAffineSystem):
         theta_dot_max: float = 5.0,
         nominal_level: float | None = NOMINAL_LEVEL,
         nominal_rate: float | None = NOMINAL_RATE,
+        nominal_gain: tuple[float, float, float, float] = NOMINAL_GAIN,
     ):
         vals = (gravity, cart_mass, pole_mass, half_length, force_max, x_threshold,
                 theta_threshold, x_extent, theta_extent, x_dot_max, theta_dot_max)
@@ -150,6 +162,10 @@ class CartPole(ControlAffineSystem):
                     (self.x_extent, self.x_dot_max, self.theta_extent, self.theta_dot_max)),
         )
         self._setup_nominal(nominal_level, nominal_rate, level_max=1.0)  # l <= 1
+        gain = tuple(float(k) for k in nominal_gain)
+        if len(gain) != 4 or not all(math.isfinite(k) for k in gain):
+            raise ValueError(f"CartPole: nominal_gain must be 4 finite numbers, got {nominal_gain!r}")
+        self.nominal_gain = gain
 
     @property
     def exit_dims(self) -> tuple[int, ...]:
@@ -175,9 +191,10 @@ class CartPole(ControlAffineSystem):
         return [[0.0], [4.0 / delta], [0.0], [-3.0 * c / (self.half_length * delta)]]
 
     def nominal_control(self, x):
-        """The LQR stabiliser ``F = clip(-K x, -force_max, force_max)`` (:data:`LQR_GAIN`),
-        ``[B, 4] -> [B, 1]``: it balances the pole and brings the cart back to the centre."""
-        k = x.new_tensor(LQR_GAIN)
+        """The LQR stabiliser ``F = clip(-K x, -force_max, force_max)``, ``K`` =
+        :attr:`nominal_gain`, ``[B, 4] -> [B, 1]``: it balances the pole and brings the cart back
+        to the centre."""
+        k = x.new_tensor(self.nominal_gain)
         return (-(x @ k)).clamp(-self.force_max, self.force_max)[..., None]
 
     def target_columns(self, s, ops):
@@ -192,5 +209,5 @@ class CartPole(ControlAffineSystem):
             "horizon": self.horizon, "x_extent": self.x_extent,
             "theta_extent": self.theta_extent, "x_dot_max": self.x_dot_max,
             "theta_dot_max": self.theta_dot_max, "nominal_level": self.nominal_level,
-            "nominal_rate": self.nominal_rate,
+            "nominal_rate": self.nominal_rate, "nominal_gain": list(self.nominal_gain),
         }
