@@ -206,7 +206,8 @@ def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
     refine(vf, evaluate, tmp_path / "run", cfg, max_rounds=1)
     state_path = tmp_path / "run" / "refine_state.json"
     st = json.loads(state_path.read_text())
-    for k in ("boundary_weight", "failure_weight", "keep_rounds", "failure_pool", "anchor_weight"):
+    for k in ("boundary_weight", "failure_weight", "keep_rounds", "failure_pool", "anchor_weight",
+              "pde_weight"):
         st["config"].pop(k)
     state_path.write_text(json.dumps(st))
     res = refine(vf, evaluate, tmp_path / "run", cfg, resume=True)
@@ -300,3 +301,35 @@ def test_terminal_loss_is_kept_when_the_supervision_is_on(tmp_path):
             v0 = cur.value(x, torch.zeros(x.shape[0]))
         err[w] = float((v0 - system.target(x)).abs().mean())
     assert err[5.0] < 0.7 * err[0.0]
+
+
+def test_without_the_residual_a_round_moves_v_only_where_the_rows_ask(tmp_path):
+    from training.io import load_value_function
+
+    x_f = torch.tensor([[0.5, 0.5]])
+    x = SingleIntegrator(dim=2, mode="avoid").sample_domain(4000, torch.Generator().manual_seed(8))
+    vf, _ = _tiny(tmp_path)
+    v0, vf0 = _value_at(vf, x), float(_value_at(vf, x_f))
+    cfg = RefineConfig(rounds=1, steps_per_round=80, points=300, focus_points=0, band_points=0,
+                       supervision_points=64, supervision_weight=0.0, failure_weight=1.0,
+                       anchor_weight=5.0, pde_weight=0.0, lr=2e-3, patience=5, threads=1,
+                       progress=False)
+    refine(vf, _synthetic((0,)), tmp_path / "ft", cfg, max_rounds=1)
+    cur = load_value_function(tmp_path / "ft" / "current")
+    drop = vf0 - float(_value_at(cur, x_f))
+    assert drop > 0.3  # pulled towards the failed rows' cost, -1
+    assert float((_value_at(cur, x) - v0).abs().mean()) < 0.2 * drop
+    with pytest.raises(ValueError, match="pde_weight 0"):
+        RefineConfig(pde_weight=0.0, supervision_weight=0.0)
+
+
+def test_probe_level_draws_the_learned_half_above_it(tmp_path):
+    vf, _ = _tiny(tmp_path)
+    n, level = 600, 0.1
+    evaluate = scenario_evaluator(epsilon=0.05, beta=0.01, probes=n, volume_samples=5000,
+                                  rollout_config=ROLL, shard_size=512, probe_level=level)
+    ev = evaluate(vf, 0)
+    starts = ev.supervision_x[:n]  # domain half first, then the learned half
+    v = _value_at(vf, starts)
+    assert (v[n // 2:] > level).all()
+    assert (v[: n // 2] <= level).any()  # the domain half is not restricted

@@ -98,6 +98,8 @@ class RefineConfig:
             latest round's.
         anchor_weight: ``w_a``, weight of the pull towards the round's starting model on the
             uniform points (0: off).
+        pde_weight: weight of the HJB residual (1; 0 turns it off and skips the gradients: a
+            round then only moves ``V`` where the rollout rows ask, held elsewhere by the anchor).
         boundary_weight: weight of the terminal loss ``mean |V(x, 0) - l(x)|`` on a quarter of the
             uniform points, for the ``vanilla`` and ``residual`` forms (``exact`` has it built in).
         patience: rounds without growth of the certified volume before the loop stops.
@@ -120,6 +122,7 @@ class RefineConfig:
     supervision_pool: int = 400_000
     failure_pool: int = 0
     anchor_weight: float = 0.0
+    pde_weight: float = 1.0
     boundary_weight: float = 1.0
     patience: int = 2
     min_gain: float = 0.0
@@ -148,10 +151,15 @@ class RefineConfig:
                 math.isfinite(self.failure_weight) and self.failure_weight >= 0):
             raise ValueError("RefineConfig.failure_weight must be None or a finite number >= 0, "
                              f"got {self.failure_weight!r}")
-        for name in ("supervision_weight", "min_gain", "boundary_weight", "anchor_weight"):
+        for name in ("supervision_weight", "min_gain", "boundary_weight", "anchor_weight",
+                     "pde_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.pde_weight == 0 and self.anchor_weight == 0 and self.supervision_weight == 0 \
+                and not self.failure_weight:
+            raise ValueError("RefineConfig: with pde_weight 0 the loss needs an anchor, "
+                             "supervision or failure weight > 0")
         if self.loss_norm not in ("l1", "l2"):
             raise ValueError(f"RefineConfig.loss_norm must be 'l1' or 'l2', got {self.loss_norm!r}")
 
@@ -276,9 +284,14 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
                               system, g))
         x = torch.cat(xs)
         tau = torch.rand(x.shape[0], generator=g) * T
-        v, gx, gt = vf.value_gradient_dtau(x.to(device), tau.to(device))
-        pde = reduce(hjb_residual(system, x.to(device), v, gx, gt), config.loss_norm)
-        loss = pde
+        if config.pde_weight > 0:
+            v, gx, gt = vf.value_gradient_dtau(x.to(device), tau.to(device))
+            pde = reduce(hjb_residual(system, x.to(device), v, gx, gt), config.loss_norm)
+        else:  # no residual: values only, where the anchor needs them
+            n_u = xs[0].shape[0]
+            v = vf.value(x[:n_u].to(device), tau[:n_u].to(device), grad=True)
+            pde = torch.zeros((), device=device)
+        loss = config.pde_weight * pde
         if anchor is not None:
             n_u = xs[0].shape[0]
             with torch.no_grad():
@@ -386,7 +399,7 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
         want = config.to_dict()
         # fields added later: what runs written before them did
         had = {"boundary_weight": 0.0, "failure_weight": None, "failure_pool": 0,
-               "anchor_weight": 0.0, **st["config"]}
+               "anchor_weight": 0.0, "pde_weight": 1.0, **st["config"]}
         ignore = set(RefineConfig.NON_SEMANTIC)
         if vf.parameterization in TERMINAL_BUILT_IN:
             ignore.add("boundary_weight")  # the exact and tube forms have no terminal loss

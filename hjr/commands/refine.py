@@ -32,7 +32,8 @@ __all__ = ["register"]
 
 _CONFIG_ARGS = ("rounds", "steps_per_round", "lr", "lr_decay", "points", "focus_points",
                 "focus_scale", "band_points", "supervision_points", "supervision_weight",
-                "failure_weight", "failure_pool", "anchor_weight", "patience", "seed", "threads")
+                "failure_weight", "failure_pool", "anchor_weight", "pde_weight", "patience", "seed",
+                "threads")
 
 
 def _table(history: list[dict]) -> str:
@@ -80,7 +81,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     rollout = RolloutConfig(dt=args.dt, integrator=args.integrator, domain_exit=args.domain_exit)
     evaluate = scenario_evaluator(epsilon=args.round_epsilon, beta=args.round_beta,
                                   probes=args.probes, seed=args.seed, rollout_config=rollout,
-                                  band_probe_share=args.band_probe_share)
+                                  band_probe_share=args.band_probe_share,
+                                  probe_level=args.probe_level)
     try:
         res = refine(vf, evaluate, args.out, config, resume=args.resume,
                      max_rounds=args.max_rounds)
@@ -164,9 +166,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="failed-rollout rows kept across rounds (0: the latest round's only)")
     p.add_argument("--anchor-weight", type=float, default=d.anchor_weight,
                    help="weight of the pull towards each round's starting model (0: off)")
+    p.add_argument("--pde-weight", type=float, default=d.pde_weight,
+                   help="weight of the HJB residual (1; 0: off, a pure rollout-row fine-tune)")
     p.add_argument("--patience", type=int, default=d.patience,
                    help="rounds without growth of the certified volume before stopping")
     p.add_argument("--probes", type=int, default=20000, help="states rolled out per round")
+    p.add_argument("--probe-level", type=float, default=0.0, metavar="L",
+                   help="draw the learned-set half of the probes from {V > L} (reach: < L) (0)")
     p.add_argument("--band-probe-share", type=float, default=0.0, metavar="S",
                    help="share of the probes drawn just inside the verified level, where the "
                         "failures that set the next level lie (0)")

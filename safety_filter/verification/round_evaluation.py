@@ -106,7 +106,7 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
                        probes: int = 20000, record_every: int | None = None,
                        volume_samples: int = 200_000, validate_samples: int = 0,
                        band_probe_share: float = 0.0, band_probe_volume: float = 0.05,
-                       seed: int = 0,
+                       probe_level: float = 0.0, seed: int = 0,
                        rollout_config: RolloutConfig | None = None, progress: bool = False,
                        **verify_kwargs):
     """An evaluator ``(vf, round) -> training.retraining.RoundEvaluation`` (module docstring).
@@ -122,6 +122,9 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
             that holds ``band_probe_volume`` of the certified set (avoid
             ``{delta < V <= q}``), where the largest failing values, which set the next round's
             level, lie; the rest is split between the domain and the learned set as before.
+        probe_level: the learned-set half of the probes is drawn from ``{V(x, T) > level}``
+            (reach: ``<``) at this level instead of 0: the failures that can set a certificate's
+            level, for a model whose failures below it do not matter.
         seed: base seed (round ``r`` verifies with seed ``seed + r`` and samples from
             ``derive_seed(seed, 7, r)``).
         rollout_config: integrator and ``dt`` of both the verification and the probes.
@@ -149,7 +152,7 @@ def scenario_evaluator(*, epsilon: float = 1e-3, beta: float = 1e-6, method: str
         half = (probes - n_band) // 2
         parts = [system.sample_domain(probes - n_band - half, g)]
         try:
-            parts.append(sample_level_set(vf, half, 0.0, g, torch.float32, "cpu")[0])
+            parts.append(sample_level_set(vf, half, probe_level, g, torch.float32, "cpu")[0])
         except EmptyLevelSetError:
             pass
         if n_band:
