@@ -52,8 +52,9 @@ def main(argv=None) -> int:
     p.add_argument("--promise-only", action="store_true",
                    help="keep the band certificates; (re)write only the episode-long records")
     p.add_argument("--no-promise", action="store_true", help="write no episode-long record")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    torch.set_num_threads(max(1, args.threads))
     import gymnasium as gym
 
     import hj_envs  # noqa: F401  (registers the envs)

@@ -198,10 +198,10 @@ def test_smallest_suite_end_to_end(tmp_path):
 
 
 def test_envs_without_a_shipped_model_skip_their_filtered_arms(tmp_path):
-    assert shipped_model_for_env("hj_envs/CartPoleSafe-v0") is None
+    assert shipped_model_for_env("hj_envs/Quadrotor2DAvoid-v0") is None
     assert shipped_model_for_env(AVOID) == "dubins3d-avoid"
-    cells = plan_cells(["hj_envs/CartPoleSafe-v0"], ["ppo"], ["switch", "deployed"], [0],
-                       {"hj_envs/CartPoleSafe-v0": {"ppo": 64}})
+    cells = plan_cells(["hj_envs/Quadrotor2DAvoid-v0"], ["ppo"], ["switch", "deployed"], [0],
+                       {"hj_envs/Quadrotor2DAvoid-v0": {"ppo": 64}})
     recs = run_suite(cells, tmp_path, log=lambda s: None)
     assert [r["status"] for r in recs] == ["skipped", "skipped"]
     assert all("no shipped verified model" in r["reason"] for r in recs)
