@@ -333,3 +333,39 @@ def test_probe_level_draws_the_learned_half_above_it(tmp_path):
     v = _value_at(vf, starts)
     assert (v[n // 2:] > level).all()
     assert (v[: n // 2] <= level).any()  # the domain half is not restricted
+
+
+def test_failure_ceiling_stops_the_pull_at_the_ceiling(tmp_path):
+    """A failed row (cost -1) pulls V down to -1 without a ceiling; with ``failure_ceiling = c``
+    above -1 the pull stops at c: V ends near c, far above where the plain pull takes it."""
+    from training.io import load_value_function
+    from training.losses import failure_ceiling_loss
+
+    v = torch.tensor([0.5, 0.1, -0.5])
+    j = torch.tensor([-1.0, -1.0, -1.0])
+    assert float(failure_ceiling_loss(v, j, 0.2)) == pytest.approx(0.3 / 3)  # relu(V - 0.2)
+    assert float(failure_ceiling_loss(v, j, -2.0)) == pytest.approx(float(
+        rollout_bound_loss("avoid", v, j)))  # below J: the plain pull to J
+
+    x_f = torch.tensor([[0.5, 0.5]])
+    end = {}
+    for c in (None, "set"):
+        vf, _ = _tiny(tmp_path)
+        start = float(_value_at(vf, x_f))
+        ceiling = None if c is None else start - 0.3
+        cfg = RefineConfig(rounds=1, steps_per_round=150, points=300, focus_points=0,
+                           band_points=0, supervision_points=64, supervision_weight=0.0,
+                           failure_weight=1.0, failure_ceiling=ceiling, anchor_weight=5.0,
+                           pde_weight=0.0, lr=2e-3, patience=5, threads=1, progress=False)
+        refine(vf, _synthetic((0,)), tmp_path / f"c{c}", cfg, max_rounds=1)
+        end[c] = float(_value_at(load_value_function(tmp_path / f"c{c}" / "current"), x_f))
+    assert end[None] < start - 0.6  # the plain pull goes well past the ceiling
+    assert start - 0.3 - 0.08 < end["set"] < start - 0.2  # stopped at the ceiling
+    with pytest.raises(ValueError, match="failure_weight a number"):
+        RefineConfig(failure_ceiling=0.0)
+    with pytest.raises(ValueError, match="failure_ceiling"):
+        RefineConfig(failure_weight=1.0, failure_ceiling=float("nan"))
+    reach = random_value_function(SingleIntegrator(dim=2, mode="reach"), width=8, depth=1, seed=0)
+    with pytest.raises(ValueError, match="avoid systems"):
+        refine(reach, _synthetic((0,)), tmp_path / "reach",
+               RefineConfig(failure_weight=1.0, failure_ceiling=0.0, progress=False))

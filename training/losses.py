@@ -43,7 +43,8 @@ import torch
 from hj_envs.system import ControlAffineSystem
 from training.ordered import ordered_mean
 
-__all__ = ["boundary_loss", "hjb_residual", "pde_loss", "reduce", "rollout_bound_loss"]
+__all__ = ["boundary_loss", "failure_ceiling_loss", "hjb_residual", "pde_loss", "reduce",
+           "rollout_bound_loss"]
 
 
 def hjb_residual(
@@ -120,3 +121,15 @@ def rollout_bound_loss(mode: str, value: torch.Tensor, cost: torch.Tensor,
     else:
         raise ValueError(f"mode must be 'avoid' or 'reach', got {mode!r}")
     return reduce(r, norm)
+
+
+def failure_ceiling_loss(value: torch.Tensor, cost: torch.Tensor, ceiling: float,
+                         norm: str = "l1") -> torch.Tensor:
+    """The failed-rollout half of :func:`rollout_bound_loss` (avoid) with a ceiling ``c``:
+    ``mean relu(V - max(J, c))``, ``[B], [B] -> []``. Where ``c <= J`` it is the plain pull to
+    ``J``; a higher ``c`` stops the pull at ``c``: a state whose policy fails is pushed out of
+    ``{V > c}`` and no further (``training.retraining.RefineConfig.failure_ceiling``)."""
+    if value.shape != cost.shape:
+        raise ValueError(f"failure_ceiling_loss: shapes {tuple(value.shape)} and "
+                         f"{tuple(cost.shape)}")
+    return reduce(torch.relu(value - torch.clamp(cost, min=float(ceiling))), norm)

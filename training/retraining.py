@@ -62,7 +62,7 @@ import torch
 from hj_envs.cpu import use_threads
 from hj_envs.fileio import atomic_write_json
 from training.io import load_value_function, save_value_function
-from training.losses import hjb_residual, reduce, rollout_bound_loss
+from training.losses import failure_ceiling_loss, hjb_residual, reduce, rollout_bound_loss
 from training.rollout_rows import Pool as _Pool
 from training.rollout_rows import jitter as _jitter
 from training.rollout_rows import succeeded as _succeeded
@@ -96,6 +96,11 @@ class RefineConfig:
         supervision_pool: most sound rollout rows kept across rounds (newest first).
         failure_pool: most failed-rollout rows kept across rounds (newest first); 0: only the
             latest round's.
+        failure_ceiling: ``c``, avoid with ``failure_weight`` only (None: off): a failed row pulls
+            ``V`` down to ``max(J, c)`` instead of ``J`` (``relu(V - max(J, c))``). With ``c``
+            between 0 and the certificate's level the failing state leaves the certified set
+            ``{V > delta}`` but not the learned one ``{V > 0}``: the learned set, and its IoU
+            against a grid, shrinks less where the policy fails on states that are truly safe.
         anchor_weight: ``w_a``, weight of the pull towards the round's starting model on the
             uniform points (0: off).
         pde_weight: weight of the HJB residual (1; 0 turns it off and skips the gradients: a
@@ -121,6 +126,7 @@ class RefineConfig:
     failure_weight: float | None = None
     supervision_pool: int = 400_000
     failure_pool: int = 0
+    failure_ceiling: float | None = None
     anchor_weight: float = 0.0
     pde_weight: float = 1.0
     boundary_weight: float = 1.0
@@ -151,6 +157,14 @@ class RefineConfig:
                 math.isfinite(self.failure_weight) and self.failure_weight >= 0):
             raise ValueError("RefineConfig.failure_weight must be None or a finite number >= 0, "
                              f"got {self.failure_weight!r}")
+        if self.failure_ceiling is not None:
+            c = self.failure_ceiling
+            if isinstance(c, bool) or not (isinstance(c, (int, float)) and math.isfinite(c)):
+                raise ValueError("RefineConfig.failure_ceiling must be None or a finite number, "
+                                 f"got {c!r}")
+            if self.failure_weight is None:
+                raise ValueError("RefineConfig.failure_ceiling needs the class-balanced loss "
+                                 "(failure_weight a number)")
         for name in ("supervision_weight", "min_gain", "boundary_weight", "anchor_weight",
                      "pde_weight"):
             v = getattr(self, name)
@@ -310,14 +324,19 @@ def _train_round(vf: NeuralValueFunction, ev: RoundEvaluation, pool: _Pool, conf
             loss = loss + config.supervision_weight * sup
         elif n_sup:  # balanced: half the rows from each class, one mean per class
             sup = torch.zeros((), device=device)
-            for (px, pt, pc), w in (((pool.x, pool.tau, pool.cost), config.supervision_weight),
-                                    ((fx, ft, fc), config.failure_weight)):
+            for failed_rows, (px, pt, pc), w in (
+                    (False, (pool.x, pool.tau, pool.cost), config.supervision_weight),
+                    (True, (fx, ft, fc), config.failure_weight)):
                 if px.shape[0] == 0 or w == 0:
                     continue
                 idx = torch.randint(px.shape[0], (max(1, n_sup // 2),), generator=g)
                 vs = vf.value(px[idx].to(device), pt[idx].to(device), grad=True)
-                sup = sup + w * rollout_bound_loss(system.mode, vs, pc[idx].to(device),
-                                                   config.loss_norm)
+                if failed_rows and config.failure_ceiling is not None:  # failed rows, capped pull
+                    sup = sup + w * failure_ceiling_loss(vs, pc[idx].to(device),
+                                                         config.failure_ceiling, config.loss_norm)
+                else:
+                    sup = sup + w * rollout_bound_loss(system.mode, vs, pc[idx].to(device),
+                                                       config.loss_norm)
             loss = loss + sup
         if not torch.isfinite(loss):
             raise FloatingPointError(f"refinement round {r}: non-finite loss at step {step}")
@@ -381,9 +400,12 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
             out_dir: str | os.PathLike, config: RefineConfig, resume: bool,
             max_rounds: int | None) -> RefineResult:
     """:func:`refine` on the threads it chose."""
+    system = vf.system
+    if config.failure_ceiling is not None and system.mode != "avoid":
+        raise ValueError(f"RefineConfig.failure_ceiling is for avoid systems; {system.name} is "
+                         f"a {system.mode} system")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    system = vf.system
     spec = system.spec()
     state_path = out / STATE_FILE
     history: list[dict] = []
@@ -399,7 +421,7 @@ def _refine(vf: NeuralValueFunction, evaluate: Callable[[NeuralValueFunction, in
         want = config.to_dict()
         # fields added later: what runs written before them did
         had = {"boundary_weight": 0.0, "failure_weight": None, "failure_pool": 0,
-               "anchor_weight": 0.0, "pde_weight": 1.0, **st["config"]}
+               "failure_ceiling": None, "anchor_weight": 0.0, "pde_weight": 1.0, **st["config"]}
         ignore = set(RefineConfig.NON_SEMANTIC)
         if vf.parameterization in TERMINAL_BUILT_IN:
             ignore.add("boundary_weight")  # the exact and tube forms have no terminal loss

@@ -32,8 +32,8 @@ __all__ = ["register"]
 
 _CONFIG_ARGS = ("rounds", "steps_per_round", "lr", "lr_decay", "points", "focus_points",
                 "focus_scale", "band_points", "supervision_points", "supervision_weight",
-                "failure_weight", "failure_pool", "anchor_weight", "pde_weight", "patience", "seed",
-                "threads")
+                "failure_weight", "failure_pool", "failure_ceiling", "anchor_weight", "pde_weight",
+                "patience", "seed", "threads")
 
 
 def _table(history: list[dict]) -> str:
@@ -164,6 +164,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: one mean over all rows)")
     p.add_argument("--failure-pool", type=int, default=d.failure_pool, metavar="ROWS",
                    help="failed-rollout rows kept across rounds (0: the latest round's only)")
+    p.add_argument("--failure-ceiling", type=float, default=None, metavar="C",
+                   help="avoid, with --failure-weight: a failed row pulls V down to max(J, C) "
+                        "instead of J (C between 0 and the expected level: the failing state "
+                        "leaves the certified set but stays in the learned one)")
     p.add_argument("--anchor-weight", type=float, default=d.anchor_weight,
                    help="weight of the pull towards each round's starting model (0: off)")
     p.add_argument("--pde-weight", type=float, default=d.pde_weight,
