@@ -3,6 +3,7 @@ against a direct run of the same episodes, its place in the signed band file, an
 
 import copy
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -101,8 +102,9 @@ def test_shipped_band_files_carry_a_current_episode_record(name):
     assert audit_episode_promise(ep, vf, cert, rerun=False) == []
     ev = ep["evidence"]
     assert ev["episodes"] == 4096 and "zero" in ev["agents"]
-    if ep["backing"] == "plan-checks":  # the deterministic avoid envs: no failure at all
-        assert all(r["failures"] == 0 for r in ev["agents"].values())
+    if ep["backing"] == "plan-checks":  # the statement's exception: filter_plan_unsafe steps
+        for r in ev["agents"].values():  # records made before the count: no failure at all
+            assert r.get("failures_unflagged", r["failures"]) == 0
     json.dumps(ep)  # JSON-ready
 
 
@@ -121,3 +123,29 @@ def test_hjr_audit_checks_the_band_file_and_its_episode_record(tmp_path, capsys)
     edited.write_text(json.dumps(raw))
     assert main(["audit", REACH[0], "--band", str(edited), "--no-rerun"]) == 2
     assert "episode" in capsys.readouterr().err
+
+
+def test_a_failure_the_plan_checks_announce_is_counted_as_flagged():
+    """A certified cart-pole start that no control holds past about 1.5 s (a cross-entropy search
+    over 0.1 s force pieces keeps it alive 73 steps at most; the plan fails at step 77): behind
+    the plan-checked filter its failure is announced by filter_plan_unsafe steps
+    (``failures_unflagged`` 0); without plan checks nothing announces it (unflagged = failures).
+    The centred start survives either way."""
+    from training.io import load_value_function
+
+    vf = load_value_function(Path(__file__).resolve().parents[1] / "benchmarks" / "models"
+                             / "cartpole-ft")
+    starts = np.array([[-1.5983952283859253, 3.920290946960449, -0.1289278268814087,
+                        -0.04181098937988281], [0.0, 0.0, 0.0, 0.0]])
+    got = {}
+    for check in (None, 0):
+        venv = gym.make_vec("hj_envs/CartPoleSafe-v0", num_envs=2,
+                            vectorization_mode="vector_entry_point")
+        env = VectorSafetyFilterWrapper(venv, vf, 0.037165917456150055, margin=0.7728,
+                                        trust="none", plan_check=check)
+        got[check] = run_first_episodes(env, lambda obs: np.zeros((2, 1), np.float32), 0,
+                                        {"state": starts})
+    assert got[None]["failed_rows"] == [0] and got[None]["unsafe_plans"] > 0
+    assert got[None]["failures_unflagged"] == 0
+    assert got[0]["failed_rows"] == [0] and got[0]["unsafe_plans"] == 0
+    assert got[0]["failures_unflagged"] == 1

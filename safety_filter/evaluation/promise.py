@@ -44,14 +44,17 @@ import numpy as np
 
 from safety_filter.verification.scenario import clopper_pearson_upper
 
-__all__ = ["PROMISE_AGENTS", "PROMISE_COUNTS", "audit_episode_promise", "episode_agent",
-           "episode_backing", "episode_promise", "episode_statement"]
+__all__ = ["PROMISE_AGENTS", "PROMISE_COUNTS", "PROMISE_COUNTS_LATER", "audit_episode_promise",
+           "episode_agent", "episode_backing", "episode_promise", "episode_statement"]
 
 #: the agents whose episodes are the evidence (``episode_agent``)
 PROMISE_AGENTS = ("zero", "random", "greedy")
 #: the counts of one agent's evidence that a replay must reproduce exactly
 PROMISE_COUNTS = ("episodes", "failures", "successes", "interventions", "restarts",
                   "expired_steps", "rescues", "unsafe_plans", "row_steps")
+#: counts added to the evidence later: a replay checks them where the record has them
+#: (``failures_unflagged``: failed episodes with no ``filter_plan_unsafe`` step up to the failure)
+PROMISE_COUNTS_LATER = ("failures_unflagged",)
 #: relative tolerance on the recorded filter level and margin (float32 network values)
 SETTING_RTOL = 1e-5
 
@@ -131,7 +134,7 @@ def _evidence_row(env_id: str, starts: np.ndarray, kind: str, vf, certificate, s
         return None
     t0 = time.perf_counter()
     out = run_first_episodes(env, policy, int(seed), {"state": starts})
-    row = {key: int(out[key]) for key in PROMISE_COUNTS}
+    row = {key: int(out[key]) for key in PROMISE_COUNTS + PROMISE_COUNTS_LATER}
     row["failure_bound"] = clopper_pearson_upper(row["failures"], row["episodes"], beta)
     row["failure_bound_95"] = clopper_pearson_upper(row["failures"], row["episodes"], 0.05)
     row["failure_rows"] = [int(i) for i in out["failed_rows"]]
@@ -168,8 +171,11 @@ def episode_statement(record: Mapping) -> str:
     ev = record["evidence"]
     parts = []
     for kind, row in ev["agents"].items():
-        parts.append(f"{kind} agent {row['failures']}/{row['episodes']} failures (at most "
-                     f"{row['failure_bound']:.3g} of its episodes from such starts with "
+        unflagged = (f", {row['failures_unflagged']} of them not announced by a "
+                     "filter_plan_unsafe step" if row.get("failures_unflagged") is not None
+                     and row["failures"] else "")
+        parts.append(f"{kind} agent {row['failures']}/{row['episodes']} failures{unflagged} (at "
+                     f"most {row['failure_bound']:.3g} of its episodes from such starts with "
                      f"confidence 1 - {ev['beta']:g}), {row['rescues']} rescues, "
                      f"{row['unsafe_plans']} unsafe-plan steps")
     tail = (f" Evidence ({ev['episodes']} starts uniform on the certified set, seed "
@@ -246,7 +252,8 @@ def audit_episode_promise(record: Mapping, vf, certificate: Any, rerun: bool = T
         if new is None:
             diffs.append(f"{kind} agent: recorded, but the env has none now")
             continue
-        for key in PROMISE_COUNTS + ("failure_rows",):
+        later = tuple(k for k in PROMISE_COUNTS_LATER if k in row)  # older records lack them
+        for key in PROMISE_COUNTS + later + ("failure_rows",):
             if row.get(key) != new.get(key):
                 diffs.append(f"{kind} agent {key}: record {row.get(key)!r}, re-run "
                              f"{new.get(key)!r}")

@@ -251,7 +251,9 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
     ``filter_expired``). Behind a filter also ``restarts`` and ``expired_steps`` (row-steps within
     first episodes whose plan restarted / ran past its horizon outside the certified set) and
     ``expired_rows`` (episodes with such a step), ``rescues`` and ``unsafe_plans`` (row-steps
-    with ``filter_rescued`` / ``filter_plan_unsafe``). ``options`` go to ``reset`` (e.g. ``{"state":
+    with ``filter_rescued`` / ``filter_plan_unsafe``) and ``failures_unflagged`` (failed episodes
+    with no ``filter_plan_unsafe`` step up to their failure: the failures a plan-checked filter
+    did not announce; without plan-check info, every failure). ``options`` go to ``reset`` (e.g. ``{"state":
     starts}``); ``classify(starts [N, n]) -> [N]`` bool (e.g. start in the certified set,
     :func:`safety_filter.integrations.starts.in_certified_set`) adds ``starts_in`` (its count),
     ``failures_in`` and ``failures_out`` (failures from starts it marks and from the others)."""
@@ -266,6 +268,7 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
     interventions = steps = fallbacks = row_steps = restarts = expired_steps = 0
     rescues = unsafe_plans = 0
     expired_rows = np.zeros(n, dtype=bool)
+    flagged = np.zeros(n, dtype=bool)  # a filter_plan_unsafe step before or at the failure
     change_sum = 0.0
     while alive.any():
         actions = policy(obs)
@@ -291,6 +294,7 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
         if "filter_rescued" in info:
             rescues += int((alive & info["filter_rescued"]).sum())
             unsafe_plans += int((alive & info["filter_plan_unsafe"]).sum())
+            flagged |= alive & ~(failed & ~new) & np.asarray(info["filter_plan_unsafe"])
         alive &= ~(np.asarray(term) | np.asarray(trunc))
     rows = np.flatnonzero(failed)
     out = {"episodes": n, "failures": int(failed.sum()), "successes": int(succeeded.sum()),
@@ -298,6 +302,7 @@ def run_first_episodes(vector_env: gym.vector.VectorEnv, policy, seed: int,
            "restarts": restarts, "expired_steps": expired_steps,
            "expired_rows": int(expired_rows.sum()), "rescues": rescues,
            "unsafe_plans": unsafe_plans,
+           "failures_unflagged": int((failed & ~flagged).sum()),
            "row_steps": row_steps, "change_sum": change_sum,
            "mean_change": change_sum / row_steps if row_steps else 0.0,
            "mean_change_when_changed": change_sum / interventions if interventions else 0.0,
