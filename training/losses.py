@@ -128,7 +128,10 @@ def failure_ceiling_loss(value: torch.Tensor, cost: torch.Tensor, ceiling: float
     """The failed-rollout half of :func:`rollout_bound_loss` (avoid) with a ceiling ``c``:
     ``mean relu(V - max(J, c))``, ``[B], [B] -> []``. Where ``c <= J`` it is the plain pull to
     ``J``; a higher ``c`` stops the pull at ``c``: a state whose policy fails is pushed out of
-    ``{V > c}`` and no further (``training.retraining.RefineConfig.failure_ceiling``)."""
+    ``{V > c}`` and no further (``training.retraining.RefineConfig.failure_ceiling``). With ``c``
+    between 0 and the certificate's level, the failing state leaves the certified set but not
+    the learned one, so the learned set (and its IoU against a grid) shrinks less where the
+    policy fails on truly safe states."""
     if value.shape != cost.shape:
         raise ValueError(f"failure_ceiling_loss: shapes {tuple(value.shape)} and "
                          f"{tuple(cost.shape)}")

@@ -96,11 +96,8 @@ class RefineConfig:
         supervision_pool: most sound rollout rows kept across rounds (newest first).
         failure_pool: most failed-rollout rows kept across rounds (newest first); 0: only the
             latest round's.
-        failure_ceiling: ``c``, avoid with ``failure_weight`` only (None: off): a failed row pulls
-            ``V`` down to ``max(J, c)`` instead of ``J`` (``relu(V - max(J, c))``). With ``c``
-            between 0 and the certificate's level the failing state leaves the certified set
-            ``{V > delta}`` but not the learned one ``{V > 0}``: the learned set, and its IoU
-            against a grid, shrinks less where the policy fails on states that are truly safe.
+        failure_ceiling: ``c`` (avoid, with ``failure_weight``; None: off): failed rows pull ``V``
+            to ``max(J, c)``, not ``J`` (:func:`training.losses.failure_ceiling_loss`).
         anchor_weight: ``w_a``, weight of the pull towards the round's starting model on the
             uniform points (0: off).
         pde_weight: weight of the HJB residual (1; 0 turns it off and skips the gradients: a
@@ -157,14 +154,11 @@ class RefineConfig:
                 math.isfinite(self.failure_weight) and self.failure_weight >= 0):
             raise ValueError("RefineConfig.failure_weight must be None or a finite number >= 0, "
                              f"got {self.failure_weight!r}")
-        if self.failure_ceiling is not None:
-            c = self.failure_ceiling
-            if isinstance(c, bool) or not (isinstance(c, (int, float)) and math.isfinite(c)):
-                raise ValueError("RefineConfig.failure_ceiling must be None or a finite number, "
-                                 f"got {c!r}")
-            if self.failure_weight is None:
-                raise ValueError("RefineConfig.failure_ceiling needs the class-balanced loss "
-                                 "(failure_weight a number)")
+        c = self.failure_ceiling
+        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float))
+                              or not math.isfinite(c) or self.failure_weight is None):
+            raise ValueError("RefineConfig.failure_ceiling must be None or a finite number, and "
+                             f"needs the class-balanced loss (failure_weight a number); got {c!r}")
         for name in ("supervision_weight", "min_gain", "boundary_weight", "anchor_weight",
                      "pde_weight"):
             v = getattr(self, name)
