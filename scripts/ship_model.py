@@ -12,6 +12,9 @@ rate stays below epsilon. Run ``scripts/band_certificates.py --models NAME`` aft
 band file. Results are printed and stored in ``benchmarks/results/shipped_<name>.json``. For a
 system with a disturbance input, ``--random-signals R`` and ``--falsifier-iterations I`` make the
 certificate (and the validation) hold against the adversary family, not only the best response.
+``--journal DIR`` checkpoints both steps (the verification shard by shard, the validation chunk
+by chunk of 100,000 states), so that a run longer than a session is done in pieces: rerun the
+same command and it goes on where it stopped, with the figures of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -44,6 +47,9 @@ def main(argv=None) -> int:
                    help="adversary family: cross-entropy falsifier iterations per state")
     p.add_argument("--falsifier-samples", type=int, default=8)
     p.add_argument("--falsifier-pieces", type=int, default=5)
+    p.add_argument("--journal", default=None, metavar="DIR",
+                   help="checkpoint the verification (DIR/verify.jsonl) and the validation "
+                        "(DIR/validate.json); the same command resumes an interrupted run")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from safety_filter.trust.certificate import training_state, write_json_atomic
@@ -61,14 +67,19 @@ def main(argv=None) -> int:
                            falsifier_iterations=args.falsifier_iterations,
                            falsifier_samples=args.falsifier_samples,
                            falsifier_pieces=args.falsifier_pieces)
+    journal = Path(args.journal) if args.journal else None
+    if journal is not None:
+        journal.mkdir(parents=True, exist_ok=True)
     result = verify(vf, 1e-3, 1e-16, 0, progress=False, robust_k=args.robust_k,
-                    rollout_config=config)
+                    rollout_config=config,
+                    journal=str(journal / "verify.jsonl") if journal else None)
     verify_s = time.perf_counter() - t0
     print(result.summary())
     if not result.certified:
         raise SystemExit(f"{args.name}: not certified; nothing shipped")
     t1 = time.perf_counter()
-    report = validate(vf, result, args.validate, 0, progress=False)
+    report = validate(vf, result, args.validate, 0, progress=False,
+                      journal=str(journal / "validate.json") if journal else None)
     validate_s = time.perf_counter() - t1
     print(report.summary())
     if report.failure_rate >= result.epsilon:

@@ -114,7 +114,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     print(result.summary())
     if args.validate and result.certified:
         report = validate(vf, result, args.validate, args.seed, device=args.device,
-                          progress=args.progress)
+                          progress=args.progress,
+                          journal=f"{args.journal}.validate.json" if args.journal else None)
         result.extra["validation"] = report.to_dict()
         print(report.summary())
     if args.out:
@@ -226,7 +227,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--validate", type=int, default=0, metavar="N",
                    help="validate on N fresh samples of the recovered set (e.g. 1000000)")
     p.add_argument("--journal", default=None, metavar="PATH",
-                   help="JSONL record of finished shards; rerunning resumes from it")
+                   help="JSONL record of finished shards (and, with --validate, PATH.validate.json "
+                        "of finished validation chunks); rerunning resumes from it")
     p.add_argument("--refined", type=int, default=0, metavar="BINS",
                    help="refined (binned) correction with BINS bins instead of the uniform one")
     p.add_argument("--refined-train", type=int, default=20000, metavar="N",

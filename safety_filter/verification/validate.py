@@ -72,11 +72,14 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
              rollout_config: RolloutConfig | None = None, domain_samples: int = 100_000,
              alpha: float = 0.05, chunk: int = 100_000, device: torch.device | str = "cpu",
              dtype: torch.dtype = torch.float32, progress: bool = True,
-             threads: int | None = None) -> ValidationReport:
+             threads: int | None = None, journal: str | None = None) -> ValidationReport:
     """Estimate the failure rate inside the recovered set and the domain fractions.
 
     ``delta`` is a number or a :class:`VerificationResult` (its level and rollout settings are
     used; an uncertified result is refused). Sampling runs in chunks of ``chunk`` states.
+    ``journal``: path of a checkpoint written after every chunk
+    (:mod:`safety_filter.verification.validation_journal`); an interrupted run resumes from it
+    with the same call and gives exactly the uninterrupted figures.
     ``threads``: torch CPU threads, chosen as the CLI does (``None`` or ``0``: the cores idle now;
     :func:`hj_envs.cpu.use_threads`); the caller's count is restored afterwards.
     """
@@ -101,21 +104,46 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
     mode, T = system.mode, system.horizon
     gen = torch.Generator(device=device)
     gen.manual_seed(derive_seed(seed, 2_000_000))
-    failures, done = 0, 0
-    bar = tqdm(total=int(n_samples), desc="validate (recovered set)", disable=not progress,
-               leave=False)
-    while done < n_samples:
+    failures, done, spent = 0, 0, 0.0
+    learned = recovered = safe = rec_fail = 0
+    phase = "set"
+    book = None
+    if journal is not None:
+        from safety_filter.trust.certificate import encode  # noqa: PLC0415
+        from safety_filter.verification.validation_journal import ValidationJournal  # noqa: PLC0415
+
+        book = ValidationJournal(journal, {
+            "value_function": encode(dict(vf.fingerprint())), "system": system.spec(),
+            "delta": repr(delta), "n_samples": int(n_samples),
+            "domain_samples": int(domain_samples), "seed": int(seed), "chunk": int(chunk),
+            "rollout": config.to_dict(), "dtype": str(dtype), "device": str(device)})
+        saved = book.restore(gen)
+        if saved is not None:
+            phase, done, spent = saved["phase"], saved["done"], saved["seconds"]
+            failures, learned, recovered = saved["failures"], saved["learned"], saved["recovered"]
+            safe, rec_fail = saved["safe"], saved["rec_fail"]
+
+    def checkpoint() -> None:
+        if book is not None:
+            book.save(gen, {"phase": phase, "done": done, "failures": failures,
+                            "learned": learned, "recovered": recovered, "safe": safe,
+                            "rec_fail": rec_fail, "seconds": spent + time.perf_counter() - t0})
+
+    bar = tqdm(total=int(n_samples), initial=done if phase == "set" else int(n_samples),
+               desc="validate (recovered set)", disable=not progress, leave=False)
+    while phase == "set" and done < n_samples:
         m = min(chunk, n_samples - done)
         x, _, _, _ = sample_level_set(vf, m, delta, gen, dtype, device)
         failures += int(rollout(vf, x, config).failed.sum())
         done += m
         bar.update(m)
+        checkpoint()
     bar.close()
-    gen.manual_seed(derive_seed(seed, 2_000_001))
-    learned = recovered = safe = rec_fail = 0
-    done = 0
-    bar = tqdm(total=int(domain_samples), desc="validate (domain)", disable=not progress,
-               leave=False)
+    if phase == "set":
+        phase, done = "domain", 0
+        gen.manual_seed(derive_seed(seed, 2_000_001))
+    bar = tqdm(total=int(domain_samples), initial=done, desc="validate (domain)",
+               disable=not progress, leave=False)
     while done < domain_samples:
         m = min(chunk, domain_samples - done)
         x = system.sample_domain(m, generator=gen, dtype=dtype, device=device)
@@ -128,6 +156,7 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
         rec_fail += int((failed & rmask).sum())
         done += m
         bar.update(m)
+        checkpoint()
     bar.close()
     n, nd = int(n_samples), int(domain_samples)
     return ValidationReport(
@@ -139,7 +168,7 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
         recovered_fraction=recovered / nd if nd else math.nan,
         policy_safe_fraction=safe / nd if nd else math.nan,
         recovered_failure_fraction_domain=rec_fail / max(recovered, 1) if nd else math.nan,
-        seconds=time.perf_counter() - t0,
+        seconds=spent + time.perf_counter() - t0,
     )
 
 
