@@ -67,9 +67,7 @@ def main(argv=None) -> int:
                            falsifier_iterations=args.falsifier_iterations,
                            falsifier_samples=args.falsifier_samples,
                            falsifier_pieces=args.falsifier_pieces)
-    journal = Path(args.journal) if args.journal else None
-    if journal is not None:
-        journal.mkdir(parents=True, exist_ok=True)
+    journal = Path(args.journal) if args.journal else None  # each file makes its own folder
     result = verify(vf, 1e-3, 1e-16, 0, progress=False, robust_k=args.robust_k,
                     rollout_config=config,
                     journal=str(journal / "verify.jsonl") if journal else None)

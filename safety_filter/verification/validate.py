@@ -104,9 +104,9 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
     mode, T = system.mode, system.horizon
     gen = torch.Generator(device=device)
     gen.manual_seed(derive_seed(seed, 2_000_000))
-    failures, done, spent = 0, 0, 0.0
-    learned = recovered = safe = rec_fail = 0
-    phase = "set"
+    # the run's whole progress: what a checkpoint saves and a resumed run starts from
+    c = {"phase": "set", "done": 0, "failures": 0, "learned": 0, "recovered": 0, "safe": 0,
+         "rec_fail": 0, "seconds": 0.0}
     book = None
     if journal is not None:
         from safety_filter.trust.certificate import encode  # noqa: PLC0415
@@ -117,57 +117,53 @@ def validate(vf, delta: float | VerificationResult, n_samples: int = 1_000_000, 
             "delta": repr(delta), "n_samples": int(n_samples),
             "domain_samples": int(domain_samples), "seed": int(seed), "chunk": int(chunk),
             "rollout": config.to_dict(), "dtype": str(dtype), "device": str(device)})
-        saved = book.restore(gen)
-        if saved is not None:
-            phase, done, spent = saved["phase"], saved["done"], saved["seconds"]
-            failures, learned, recovered = saved["failures"], saved["learned"], saved["recovered"]
-            safe, rec_fail = saved["safe"], saved["rec_fail"]
+        c.update(book.restore(gen) or {})
+    spent = c["seconds"]
 
     def checkpoint() -> None:
         if book is not None:
-            book.save(gen, {"phase": phase, "done": done, "failures": failures,
-                            "learned": learned, "recovered": recovered, "safe": safe,
-                            "rec_fail": rec_fail, "seconds": spent + time.perf_counter() - t0})
+            book.save(gen, {**c, "seconds": spent + time.perf_counter() - t0})
 
-    bar = tqdm(total=int(n_samples), initial=done if phase == "set" else int(n_samples),
+    bar = tqdm(total=int(n_samples), initial=c["done"] if c["phase"] == "set" else int(n_samples),
                desc="validate (recovered set)", disable=not progress, leave=False)
-    while phase == "set" and done < n_samples:
-        m = min(chunk, n_samples - done)
+    while c["phase"] == "set" and c["done"] < n_samples:
+        m = min(chunk, n_samples - c["done"])
         x, _, _, _ = sample_level_set(vf, m, delta, gen, dtype, device)
-        failures += int(rollout(vf, x, config).failed.sum())
-        done += m
+        c["failures"] += int(rollout(vf, x, config).failed.sum())
+        c["done"] += m
         bar.update(m)
         checkpoint()
     bar.close()
-    if phase == "set":
-        phase, done = "domain", 0
+    if c["phase"] == "set":
+        c["phase"], c["done"] = "domain", 0
         gen.manual_seed(derive_seed(seed, 2_000_001))
-    bar = tqdm(total=int(domain_samples), initial=done, desc="validate (domain)",
+    bar = tqdm(total=int(domain_samples), initial=c["done"], desc="validate (domain)",
                disable=not progress, leave=False)
-    while done < domain_samples:
-        m = min(chunk, domain_samples - done)
+    while c["done"] < domain_samples:
+        m = min(chunk, domain_samples - c["done"])
         x = system.sample_domain(m, generator=gen, dtype=dtype, device=device)
         v = _values(vf, x, T)
-        learned += int((v > 0).sum() if mode == "avoid" else (v <= 0).sum())
+        c["learned"] += int((v > 0).sum() if mode == "avoid" else (v <= 0).sum())
         rmask = level_mask(v, delta, mode)
-        recovered += int(rmask.sum())
+        c["recovered"] += int(rmask.sum())
         failed = rollout(vf, x, config).failed
-        safe += int((~failed).sum())
-        rec_fail += int((failed & rmask).sum())
-        done += m
+        c["safe"] += int((~failed).sum())
+        c["rec_fail"] += int((failed & rmask).sum())
+        c["done"] += m
         bar.update(m)
         checkpoint()
     bar.close()
-    n, nd = int(n_samples), int(domain_samples)
+    n, nd, failures = int(n_samples), int(domain_samples), c["failures"]
     return ValidationReport(
         delta=delta, mode=mode, samples=n, failures=failures,
         failure_rate=failures / n if n else math.nan,
         failure_rate_upper=clopper_pearson_upper(failures, n, alpha) if n else math.nan,
         alpha=alpha, domain_samples=nd,
-        learned_fraction=learned / nd if nd else math.nan,
-        recovered_fraction=recovered / nd if nd else math.nan,
-        policy_safe_fraction=safe / nd if nd else math.nan,
-        recovered_failure_fraction_domain=rec_fail / max(recovered, 1) if nd else math.nan,
+        learned_fraction=c["learned"] / nd if nd else math.nan,
+        recovered_fraction=c["recovered"] / nd if nd else math.nan,
+        policy_safe_fraction=c["safe"] / nd if nd else math.nan,
+        recovered_failure_fraction_domain=c["rec_fail"] / max(c["recovered"], 1) if nd
+        else math.nan,
         seconds=spent + time.perf_counter() - t0,
     )
 

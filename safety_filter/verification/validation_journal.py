@@ -50,7 +50,7 @@ class ValidationJournal:
         return {k: v for k, v in self.state.items() if k != "generator"}
 
     def save(self, gen: torch.Generator, counters: dict) -> None:
-        """Record ``counters`` (phase, done, failures, ..., seconds) and ``gen``'s state."""
+        """Record ``counters`` (the run's progress, JSON-ready) and ``gen``'s state."""
         raw = gen.get_state().numpy().tobytes()
         self.state = {**counters, "generator": base64.b64encode(raw).decode("ascii")}
         self.path.parent.mkdir(parents=True, exist_ok=True)
