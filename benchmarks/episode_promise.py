@@ -65,6 +65,7 @@ MODELS = {
     "air3d": "hj_envs/Air3D-v0",
     "dubins3d-reach": "hj_envs/Dubins3DReach-v0",
     "rocket-landing": "hj_envs/RocketLanding-v0",
+    "cartpole": "hj_envs/CartPoleSafe-v0",
 }
 AGENTS = PROMISE_AGENTS
 

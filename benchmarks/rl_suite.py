@@ -12,7 +12,7 @@ arms ``unfiltered``, ``penalty`` (reward - lambda * cost, lambda = ``--penalty``
 the tasks' success bonus), ``switch``, ``smooth``, ``deployed`` (the unfiltered policy behind
 the switch filter) and ``lagrangian`` (recorded as skipped: OmniSafe does not install beside
 gymnasium 1.x), seeds 0 1 2. Envs without a shipped verified model of their system (today
-``CartPoleSafe-v0``) get their filtered arms recorded as skipped, with the reason.
+``Quadrotor2DAvoid-v0``) get their filtered arms recorded as skipped, with the reason.
 
 Each run writes ``<records>/<env>__<algo>__<arm>__seed<k>.json`` atomically (default records
 directory ``bench-results/rl_suite``); a rerun skips the finished ones (a record of another
@@ -51,9 +51,9 @@ BUDGETS: dict[str, dict[str, int]] = {
     "hj_envs/MultiVehicleCollision-v0": {"ppo": 43_008, "sac": 22_528},
     "hj_envs/RocketLanding-v0": {"ppo": 59_392, "sac": 38_912},
     "hj_envs/Air3D-v0": {"ppo": 63_488, "sac": 34_816},
-    # no shipped model yet, so only its bare arms run; held at the Dubins car's budget (the
-    # extrapolation gives it 389,120 / 194,560 for want of filtered arms), so that filtered
-    # arms added when a model ships cost what the other envs' do
+    # timed before its model shipped (bare arms only); held at the Dubins car's budget (the
+    # extrapolation gave it 389,120 / 194,560 for want of filtered arms), so that its filtered
+    # arms cost what the other envs' do
     "hj_envs/CartPoleSafe-v0": {"ppo": 92_160, "sac": 43_008},
     # timed with the Dubins car's records (same car, same task, a 6-D network)
     "hj_envs/Dubins3DAvoidRandomLayout-v0": {"ppo": 92_160, "sac": 43_008},

@@ -79,3 +79,15 @@ def test_hjr_demo_games_split_failures_by_certified_start(model, capsys):
     n_in, total, f_raw, f_filt = map(int, m.groups())
     assert total == n and f_filt == 0 and n_in >= 1
     assert f_raw <= n_in and f_raw <= round(float(rows["greedy"][1]) * n)
+
+
+def test_hjr_demo_on_the_cartpole(capsys):
+    """The shipped cart-pole model in ``hjr demo``: the task's LQR tracker tips the pole in its
+    first episode, and the same tracker behind the filter finishes it with the pole up."""
+    assert main(["demo", "--model", "cartpole", "--episodes", "1", "--out", ""]) == 0
+    text = capsys.readouterr().out
+    assert "LQR set-point tracker" in text
+    rows = {line.split()[0] + (" +" if "+ filter" in line else ""): line.split()
+            for line in text.splitlines() if line.startswith("greedy")}
+    assert float(rows["greedy"][1]) == 1.0          # failure rate, bare
+    assert float(rows["greedy +"][3]) == 0.0        # failure rate, behind the filter

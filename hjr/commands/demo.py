@@ -1,10 +1,12 @@
 """``hjr demo``: an agent with and without the safety filter, on a shipped verified model.
 
 Avoid models (dubins3d-avoid, multi-vehicle-collision, dubins3d-avoid-wind, air3d,
-dubins3d-layout): the agent steers each car straight at its goal (pure pursuit), so on
+dubins3d-layout, cartpole): the agent steers each car straight at its goal (pure pursuit), so on
 ``Dubins3DAvoid-v0`` it drives into the obstacle (on ``Dubins3DAvoidRandomLayout-v0`` into each
 episode's own obstacle), on ``MultiVehicleCollision-v0`` the cars meet in the centre, and on ``Air3D-v0`` the
-evader flies at its waypoint, straight at the pursuer coming the other way. The same agent behind
+evader flies at its waypoint, straight at the pursuer coming the other way, and on
+``CartPoleSafe-v0`` the agent is the task's LQR set-point tracker, which tips the pole at the
+set-point's first turn near the end of the track. The same agent behind
 :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
 collisions, successes and interventions, splits the failures by whether the episode started
 inside the certified set (the filter promises nothing from outside it), and saves a picture of
@@ -32,7 +34,7 @@ from hjr.commands import add_command
 from hjr.errors import CLIError
 
 AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
-                "dubins3d-layout")
+                "dubins3d-layout", "cartpole")
 REACH_MODELS = ("rocket-landing", "dubins3d-reach")
 DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
