@@ -4,7 +4,7 @@
         [--seeds 0 1 2] [--timesteps N | --scale F] [--n-envs 16] [--eval-episodes 100]
         [--penalty 10] [--margin M] [--latency-rows 1 4096] [--latency-steps 10]
         [--records DIR] [--ray ADDRESS|local] [--table PATH] [--figures DIR] [--docs PAGE]
-        [--label TEXT] [--threads 1]
+        [--label TEXT] [--threads 1] [--publish-only]
 
 Runs :mod:`safety_filter.evaluation.suite` over the cells ``(env, algo, arm, seed)``: by default
 every env id registered when it starts (``hj_envs.envs.catalog.env_ids``), both algorithms, the
@@ -21,7 +21,9 @@ local Ray, ``--ray ADDRESS`` on a cluster (``ray.init(address=...)``; the worker
 package installed); the records are the same either way. At the end it writes the markdown
 (``--table``, default ``bench-results/rl_suite.md``), one learning-curve PNG per env
 (``--figures``, default ``bench-results``) and, with ``--docs``, the section of that page between
-``<!-- rl-suite:begin -->`` and ``<!-- rl-suite:end -->``.
+``<!-- rl-suite:begin -->`` and ``<!-- rl-suite:end -->``. ``--publish-only`` runs nothing and
+writes those outputs from the records already there; the section then counts the cells that
+have no record ("k of n runs recorded"), and the table leaves them out.
 
 Timesteps per run (:data:`BUDGETS`) were chosen from timed small runs of every env (PPO 8,192
 and SAC 2,048 steps, one seed, the unfiltered, switch, smooth and deployed arms, at the filter's
@@ -129,6 +131,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--figures", default=default_out(""), help="PNG directory")
     p.add_argument("--docs", help="a docs page whose rl-suite section is rewritten")
     p.add_argument("--label", default="RL suite", help="the section's first line")
+    p.add_argument("--publish-only", action="store_true",
+                   help="run no cell: write the table, figures and section from the records")
     return p
 
 
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from hj_envs.envs.catalog import env_ids
-    from safety_filter.evaluation.suite import plan_cells, run_suite
+    from safety_filter.evaluation.suite import load_records, plan_cells, run_suite
     from safety_filter.evaluation.suite_report import publish
 
     torch.set_num_threads(args.threads)
@@ -153,9 +157,16 @@ def main(argv: list[str] | None = None) -> int:
                        margin=args.margin, curve_points=args.curve_points,
                        latency_rows=tuple(args.latency_rows), latency_steps=args.latency_steps,
                        threads=args.threads)
-    records = run_suite(cells, args.records, args.ray)
+    if args.publish_only:
+        records = load_records(args.records, cells)
+        print(f"{len(records)} of {len(cells)} cells have a record in {args.records}; "
+              "running none (--publish-only)")
+    else:
+        records = run_suite(cells, args.records, args.ray)
+    # the command that makes the records: --publish-only is left out, it makes none
     command = "python benchmarks/rl_suite.py " + " ".join(
-        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
+        if a != "--publish-only")
     print(publish(records, cells, command.strip(), args.label, args.table, args.figures,
                   args.docs))
     return 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -205,6 +206,30 @@ def test_envs_without_a_shipped_model_skip_their_filtered_arms(tmp_path):
     recs = run_suite(cells, tmp_path, log=lambda s: None)
     assert [r["status"] for r in recs] == ["skipped", "skipped"]
     assert all("no shipped verified model" in r["reason"] for r in recs)
+
+
+def test_publish_only_writes_the_outputs_from_the_records_and_runs_nothing(tmp_path,
+                                                                          monkeypatch):
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    monkeypatch.syspath_prepend(str(bench))  # the script imports its sibling _output
+    spec = importlib.util.spec_from_file_location("rl_suite_script", bench / "rl_suite.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    quad = "hj_envs/Quadrotor2DAvoid-v0"
+    rec = tmp_path / "rec"
+    # one of the two cells recorded (skipped: the quadrotor has no shipped model)
+    run_suite(plan_cells([quad], ["ppo"], ["switch"], [0], {quad: {"ppo": 64}}), rec,
+              log=lambda s: None)
+    args = ["--envs", quad, "--algos", "ppo", "--arms", "switch", "deployed", "--seeds", "0",
+            "--timesteps", "64", "--records", str(rec), "--table", str(tmp_path / "t.md"),
+            "--figures", str(tmp_path / "fig"), "--publish-only"]
+    assert script.main(args) == 0
+    md = (tmp_path / "t.md").read_text()
+    assert "1 of 2 runs recorded" in md and "--publish-only" not in md
+    assert "--timesteps 64" in md and "| `Quadrotor2DAvoid-v0` | PPO | switch |" in md
+    assert "| deployed |" not in md  # the cell without a record is left out, not run
+    assert sorted(p.name for p in rec.glob("*.json")) == [
+        "hj_envs-Quadrotor2DAvoid-v0__ppo__switch__seed0.json"]
 
 
 def _untimed(rec: dict) -> str:
