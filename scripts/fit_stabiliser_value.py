@@ -1,0 +1,115 @@
+"""Fit a tube value network to the rollout value of a system's nominal stabiliser.
+
+    hjr train quadrotor2d --preset cpu --parameterization tube --steps 1 --curriculum-steps 0 \\
+        --out runs/q0                      # an untrained network of the right shape
+    python scripts/fit_stabiliser_value.py runs/q0 --out runs/qfit --rollouts 400000 \\
+        --steps 6000 --lr 1e-4 --over 5 --level-only --threads 2
+
+The stabiliser's value is ``J(x, tau) = min_{0 <= s <= tau} l(x(s))`` along the Euler rollout
+(``--dt``, default 2.5 ms, the verifier's) of ``u = system.nominal_control(x)`` from ``x``:
+``[n, K + 1]`` for ``tau_k = k dt``, ``K = T / dt``. It is a lower bound of the avoid value
+(the stabiliser is one admissible control), ``J(x, 0) = l(x)`` and ``J`` falls with ``tau``, as
+the tube form ``V = l - tau a softplus(N)`` does. The network is fitted to it by the loss
+``mean(over * relu(V - J) + relu(J - V))`` on rows ``(x_i, tau_k)`` drawn at random, half of
+them at ``tau = T`` where the certificate reads ``V``; ``--over > 1`` punishes overestimates
+more, because an overestimate is what a verification fails on. ``--level-only`` stores the
+system with ``nominal_rate = None``, so the value-induced policy runs the stabiliser wherever
+``V > nominal_level`` (hj_envs.policy). This is a supervised fit, not DeepReach's HJB training:
+docs/classics.md ("A network fitted to the hover stabiliser") has what it certified.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hj_envs.systems import make_system  # noqa: E402
+from training.io import load_value_function, save_value_function  # noqa: E402
+
+
+def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float) -> torch.Tensor:
+    """``J[i, k] = min_{j <= k} l(x_j)`` along the Euler rollout of the nominal stabiliser from
+    ``x0[i]``: ``[n, d] -> [n, steps + 1]``."""
+    J = torch.empty(x0.shape[0], steps + 1, dtype=x0.dtype)
+    with torch.no_grad():
+        x = x0.clone()
+        m = system.target(x)
+        J[:, 0] = m
+        for k in range(steps):
+            x = x + dt * system.dynamics(x, system.nominal_control(x))
+            m = torch.minimum(m, system.target(x))
+            J[:, k + 1] = m
+    return J
+
+
+def fit(vf, x0: torch.Tensor, J: torch.Tensor, dt: float, steps: int, lr: float, over: float,
+        batch: int = 8192, log=print) -> list[float]:
+    """Adam on the asymmetric L1 loss of the module docstring; returns the loss per step."""
+    opt = torch.optim.Adam(vf.net.parameters(), lr=lr)
+    n, K = J.shape[0], J.shape[1] - 1
+    losses = []
+    t0 = time.perf_counter()
+    for it in range(steps):
+        i = torch.randint(0, n, (batch,))
+        k = torch.randint(0, K + 1, (batch,))
+        k[: batch // 2] = K
+        e = vf._value(x0[i], k.to(x0.dtype) * dt) - J[i, k]
+        loss = torch.where(e > 0, over * e, -e).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        if it % 500 == 0 or it == steps - 1:
+            log(f"step {it} loss {loss.item():.4f} ({time.perf_counter() - t0:.0f} s)")
+    return losses
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("init", help="a tube-form model directory or .json to start from")
+    p.add_argument("--out", required=True)
+    p.add_argument("--rollouts", type=int, default=400_000)
+    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--over", type=float, default=5.0, help="weight of an overestimate")
+    p.add_argument("--dt", type=float, default=0.0025)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--level-only", action="store_true", help="store nominal_rate = None")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    vf = load_value_function(args.init)
+    if vf.parameterization != "tube":
+        raise ValueError(f"{args.init} is a {vf.parameterization!r} network; the fit needs 'tube'")
+    s = vf.system
+    K = int(round(s.horizon / args.dt))
+    if abs(K * args.dt - s.horizon) > 1e-9 * s.horizon:
+        raise ValueError(f"--dt {args.dt} does not divide the horizon {s.horizon}")
+    lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in (s.domain_low, s.domain_high))
+    x0 = lo + (hi - lo) * torch.rand(args.rollouts, len(lo))
+    t0 = time.perf_counter()
+    J = stabiliser_value(s, x0, K, args.dt)
+    share = [round(float((J[:, -1] > c).float().mean()), 4) for c in (0.0, 0.05, 0.1, 0.2)]
+    print(f"{args.rollouts} rollouts of {K} steps in {time.perf_counter() - t0:.0f} s; share of "
+          f"the domain with J(x, T) > 0, 0.05, 0.1, 0.2: {share}", flush=True)
+    losses = fit(vf, x0, J, args.dt, args.steps, args.lr, args.over)
+    if args.level_only:
+        vf.system = make_system(s.name, **{**s.params(), "nominal_rate": None})
+    meta = {"fit": {"target": "nominal stabiliser rollout value", "rollouts": args.rollouts,
+                    "steps": args.steps, "lr": args.lr, "over": args.over, "dt": args.dt,
+                    "seed": args.seed, "final_loss": losses[-1] if losses else None,
+                    "from": str(args.init)}}
+    print(f"wrote {save_value_function(vf, args.out, metadata=meta)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""scripts/fit_stabiliser_value.py: the stabiliser's rollout value against hand-derived cases of
+the quadrotor, and the fit end to end on the cart-pole's tube network."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from hj_envs.systems import make_system
+from training.io import load_value_function
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("fit_stabiliser_value",
+                                                  ROOT / "scripts/fit_stabiliser_value.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_rollout_value_of_hover_and_of_a_fall_onto_the_floor():
+    s = make_system("quadrotor2d")
+    hover = [-1.5, 1.0, 0.0, 0.0, 0.0, 0.0]  # at rest, 1 m from floor and roof: it stays
+    falling = [-1.5, 0.3, 0.0, 0.0, -2.0, 0.0]  # no thrust stops 2 m/s within 0.3 m
+    J = _script().stabiliser_value(s, torch.tensor([hover, falling]), 400, 0.0025)
+    l0 = s.target(torch.tensor([hover, falling]))
+    assert torch.equal(J[:, 0], l0)
+    assert bool((J[:, 1:] <= J[:, :-1]).all())  # a running minimum
+    assert J[0, -1] == pytest.approx(float(l0[0]), abs=1e-4)
+    # the most upward acceleration is 2 T_max / m - g = 0.98 m/s^2, so z(t) >= 0.3 - 2t
+    # + 0.49 t^2 reaches the floor no earlier than t = (2 - sqrt(4 - 4 * 0.49 * 0.3)) / 0.98
+    a_up = 2 * s.thrust_max / s.mass - s.gravity
+    t_hit = (2 - math.sqrt(4 - 2 * a_up * 0.3)) / a_up
+    k_hit = int(t_hit / 0.0025)
+    assert float(J[1, -1]) < 0 and float(J[1, k_hit - 2]) > 0
+
+
+def test_fit_end_to_end_on_the_cartpole(tmp_path):
+    mod = _script()
+    init = ROOT / "benchmarks/models/cartpole-ft"
+    out = tmp_path / "fit"
+    assert mod.main([str(init), "--out", str(out), "--rollouts", "2000", "--steps", "60",
+                     "--lr", "1e-3", "--level-only"]) == 0
+    vf = load_value_function(out)
+    assert vf.system.nominal_rate is None and vf.parameterization == "tube"
+    fit = vf.metadata["fit"]
+    assert fit["rollouts"] == 2000 and fit["steps"] == 60 and math.isfinite(fit["final_loss"])
+    with pytest.raises(ValueError, match="needs 'tube'"):
+        mod.main([str(ROOT / "training/pretrained/dubins3d-avoid.json"), "--out",
+                  str(tmp_path / "x"), "--rollouts", "10", "--steps", "1"])
