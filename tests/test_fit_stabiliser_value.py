@@ -3,7 +3,6 @@ the quadrotor, and the fit end to end on the cart-pole's tube network."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -11,17 +10,14 @@ import pytest
 import torch
 
 from hj_envs.systems import make_system
+from tests.scripts_loader import load_script
 from training.io import load_value_function
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("fit_stabiliser_value",
-                                                  ROOT / "scripts/fit_stabiliser_value.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/fit_stabiliser_value.py")
 
 
 def test_rollout_value_of_hover_and_of_a_fall_onto_the_floor():

@@ -3,12 +3,12 @@ are their mean, and networks of different systems are refused."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
 
+from tests.scripts_loader import load_script
 from training.io import load_value_function
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,11 +16,7 @@ A, B = ROOT / "benchmarks/models/cartpole-refined", ROOT / "benchmarks/models/ca
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("interpolate_models",
-                                                  ROOT / "scripts/interpolate_models.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/interpolate_models.py")
 
 
 def test_endpoints_are_the_networks_and_the_midpoint_is_their_mean(tmp_path):
