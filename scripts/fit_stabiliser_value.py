@@ -21,6 +21,7 @@ docs/classics.md ("A network fitted to the hover stabiliser") has what it certif
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -49,14 +50,26 @@ def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float) -> torch.T
     return J
 
 
+def lr_at(it: int, steps: int, lr: float, lr_end: float | None) -> float:
+    """The step size at step ``it`` of ``steps``: ``lr`` throughout when ``lr_end`` is None, else
+    the cosine from ``lr`` (step 0) to ``lr_end`` (the last step)."""
+    if lr_end is None or steps <= 1:
+        return lr
+    c = 0.5 * (1.0 + math.cos(math.pi * it / (steps - 1)))
+    return lr_end + (lr - lr_end) * c
+
+
 def fit(vf, x0: torch.Tensor, J: torch.Tensor, dt: float, steps: int, lr: float, over: float,
-        batch: int = 8192, log=print) -> list[float]:
-    """Adam on the asymmetric L1 loss of the module docstring; returns the loss per step."""
+        batch: int = 8192, log=print, lr_end: float | None = None) -> list[float]:
+    """Adam on the asymmetric L1 loss of the module docstring (step size :func:`lr_at`);
+    returns the loss per step."""
     opt = torch.optim.Adam(vf.net.parameters(), lr=lr)
     n, K = J.shape[0], J.shape[1] - 1
     losses = []
     t0 = time.perf_counter()
     for it in range(steps):
+        for group in opt.param_groups:
+            group["lr"] = lr_at(it, steps, lr, lr_end)
         i = torch.randint(0, n, (batch,))
         k = torch.randint(0, K + 1, (batch,))
         k[: batch // 2] = K
@@ -78,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rollouts", type=int, default=400_000)
     p.add_argument("--steps", type=int, default=6000)
     p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr-end", type=float, default=None,
+                   help="cosine-decay the step size to this by the last step (default: constant)")
     p.add_argument("--over", type=float, default=5.0, help="weight of an overestimate")
     p.add_argument("--dt", type=float, default=0.0025)
     p.add_argument("--seed", type=int, default=1)
@@ -100,13 +115,16 @@ def main(argv: list[str] | None = None) -> int:
     share = [round(float((J[:, -1] > c).float().mean()), 4) for c in (0.0, 0.05, 0.1, 0.2)]
     print(f"{args.rollouts} rollouts of {K} steps in {time.perf_counter() - t0:.0f} s; share of "
           f"the domain with J(x, T) > 0, 0.05, 0.1, 0.2: {share}", flush=True)
-    losses = fit(vf, x0, J, args.dt, args.steps, args.lr, args.over)
+    losses = fit(vf, x0, J, args.dt, args.steps, args.lr, args.over, lr_end=args.lr_end)
     if args.level_only:
         vf.system = make_system(s.name, **{**s.params(), "nominal_rate": None})
     meta = {"fit": {"target": "nominal stabiliser rollout value", "rollouts": args.rollouts,
-                    "steps": args.steps, "lr": args.lr, "over": args.over, "dt": args.dt,
-                    "seed": args.seed, "final_loss": losses[-1] if losses else None,
-                    "from": str(args.init)}}
+                    "steps": args.steps, "lr": args.lr, "lr_end": args.lr_end, "over": args.over,
+                    "dt": args.dt, "seed": args.seed,
+                    "final_loss": losses[-1] if losses else None, "from": str(args.init)}}
+    earlier = (vf.metadata or {}).get("fit")
+    if earlier is not None:  # a fit continued from an earlier fit keeps that one's record
+        meta["fit"]["continues"] = earlier
     print(f"wrote {save_value_function(vf, args.out, metadata=meta)}")
     return 0
 

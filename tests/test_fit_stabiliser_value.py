@@ -50,3 +50,25 @@ def test_fit_end_to_end_on_the_cartpole(tmp_path):
     with pytest.raises(ValueError, match="needs 'tube'"):
         mod.main([str(ROOT / "training/pretrained/dubins3d-avoid.json"), "--out",
                   str(tmp_path / "x"), "--rollouts", "10", "--steps", "1"])
+
+
+def test_cosine_step_size_runs_from_lr_to_lr_end():
+    lr_at = _script().lr_at
+    assert lr_at(0, 100, 1e-3, 1e-5) == pytest.approx(1e-3)
+    assert lr_at(99, 100, 1e-3, 1e-5) == pytest.approx(1e-5)
+    assert lr_at(33, 67, 1e-3, 1e-5) == pytest.approx(0.5 * (1e-3 + 1e-5))  # the midpoint
+    seq = [lr_at(i, 100, 1e-3, 1e-5) for i in range(100)]
+    assert all(a >= b for a, b in zip(seq, seq[1:]))
+    assert lr_at(50, 100, 1e-3, None) == 1e-3
+
+
+def test_a_continued_fit_keeps_the_earlier_fits_record(tmp_path):
+    mod = _script()
+    first, second = tmp_path / "a", tmp_path / "b"
+    init = str(ROOT / "benchmarks/models/cartpole-ft")
+    assert mod.main([init, "--out", str(first), "--rollouts", "500", "--steps", "5"]) == 0
+    assert mod.main([str(first), "--out", str(second), "--rollouts", "400", "--steps", "4",
+                     "--lr-end", "1e-6", "--seed", "2"]) == 0
+    fit = load_value_function(second).metadata["fit"]
+    assert fit["rollouts"] == 400 and fit["lr_end"] == 1e-6 and fit["seed"] == 2
+    assert fit["continues"]["rollouts"] == 500 and "continues" not in fit["continues"]
