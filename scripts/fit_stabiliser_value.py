@@ -4,6 +4,8 @@
         --out runs/q0                      # an untrained network of the right shape
     python scripts/fit_stabiliser_value.py runs/q0 --out runs/qfit --rollouts 400000 \\
         --steps 6000 --lr 1e-4 --over 5 --level-only --threads 2
+    python scripts/fit_stabiliser_value.py runs/qfit --out runs/qfit-wind --wind 0.3 \
+        --adversary runs/qfit ...           # the windy system, wind from runs/qfit's value
 
 The stabiliser's value is ``J(x, tau) = min_{0 <= s <= tau} l(x(s))`` along the Euler rollout
 (``--dt``, default 2.5 ms, the verifier's) of ``u = system.nominal_control(x)`` from ``x``:
@@ -15,7 +17,9 @@ them at ``tau = T`` where the certificate reads ``V``; ``--over > 1`` punishes o
 more, because an overestimate is what a verification fails on. ``--level-only`` stores the
 system with ``nominal_rate = None``, so the value-induced policy runs the stabiliser wherever
 ``V > nominal_level`` (hj_envs.policy). This is a supervised fit, not DeepReach's HJB training:
-docs/classics.md ("A network fitted to the hover stabiliser") has what it certified.
+docs/classics.md ("A network fitted to the hover stabiliser") has what it certified. With
+``--wind W`` the fitted system has a wind bound ``W`` and the rollouts blow the wind's best
+response to the value of ``--adversary`` (:func:`stabiliser_value`).
 """
 
 from __future__ import annotations
@@ -35,18 +39,32 @@ from hj_envs.systems import make_system  # noqa: E402
 from training.io import load_value_function, save_value_function  # noqa: E402
 
 
-def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float) -> torch.Tensor:
+def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float, adversary=None,
+                     chunk: int = 100_000) -> torch.Tensor:
     """``J[i, k] = min_{j <= k} l(x_j)`` along the Euler rollout of the nominal stabiliser from
-    ``x0[i]``: ``[n, d] -> [n, steps + 1]``."""
+    ``x0[i]``: ``[n, d] -> [n, steps + 1]``. On a system with a disturbance input, ``adversary``
+    (a value function of the same state space) blows its best response to that value,
+    ``d_j = d*(x_j, grad V_adv(x_j, T))`` (``ControlAffineSystem.optimal_disturbance``), a
+    feedback that does not depend on time, so that ``J[:, k]`` is the value of the horizon
+    ``k dt`` under it."""
+    if (adversary is None) != (system.disturbance_set is None):
+        raise ValueError("a system with a disturbance input needs an adversary, and one without "
+                         f"takes none ({system.name}, wind {getattr(system, 'wind', None)})")
     J = torch.empty(x0.shape[0], steps + 1, dtype=x0.dtype)
-    with torch.no_grad():
-        x = x0.clone()
-        m = system.target(x)
-        J[:, 0] = m
+    for a in range(0, x0.shape[0], chunk):
+        x = x0[a:a + chunk].clone()
+        with torch.no_grad():
+            m = system.target(x)
+        J[a:a + chunk, 0] = m
         for k in range(steps):
-            x = x + dt * system.dynamics(x, system.nominal_control(x))
-            m = torch.minimum(m, system.target(x))
-            J[:, k + 1] = m
+            d = None
+            if adversary is not None:
+                _, grad = adversary.value_and_gradient(x, system.horizon)
+                d = system.optimal_disturbance(x, grad.detach())
+            with torch.no_grad():
+                x = x + dt * system.dynamics(x, system.nominal_control(x), d)
+                m = torch.minimum(m, system.target(x))
+            J[a:a + chunk, k + 1] = m
     return J
 
 
@@ -97,6 +115,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dt", type=float, default=0.0025)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--level-only", action="store_true", help="store nominal_rate = None")
+    p.add_argument("--wind", type=float, default=None,
+                   help="fit for this wind bound (m/s^2 per axis) instead of the init's")
+    p.add_argument("--adversary", default=None,
+                   help="value function whose best response blows the wind in the rollouts "
+                        "(needed when the system has a wind)")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -104,14 +127,20 @@ def main(argv: list[str] | None = None) -> int:
     vf = load_value_function(args.init)
     if vf.parameterization != "tube":
         raise ValueError(f"{args.init} is a {vf.parameterization!r} network; the fit needs 'tube'")
+    if args.wind is not None:
+        vf.system = make_system(vf.system.name, **{**vf.system.params(), "wind": args.wind})
     s = vf.system
+    adversary = load_value_function(args.adversary) if args.adversary else None
+    if adversary is not None and adversary.system.state_dim != s.state_dim:
+        raise ValueError(f"--adversary {args.adversary} is a {adversary.system.state_dim}-D value; "
+                         f"{s.name} is {s.state_dim}-D")
     K = int(round(s.horizon / args.dt))
     if abs(K * args.dt - s.horizon) > 1e-9 * s.horizon:
         raise ValueError(f"--dt {args.dt} does not divide the horizon {s.horizon}")
     lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in (s.domain_low, s.domain_high))
     x0 = lo + (hi - lo) * torch.rand(args.rollouts, len(lo))
     t0 = time.perf_counter()
-    J = stabiliser_value(s, x0, K, args.dt)
+    J = stabiliser_value(s, x0, K, args.dt, adversary)
     share = [round(float((J[:, -1] > c).float().mean()), 4) for c in (0.0, 0.05, 0.1, 0.2)]
     print(f"{args.rollouts} rollouts of {K} steps in {time.perf_counter() - t0:.0f} s; share of "
           f"the domain with J(x, T) > 0, 0.05, 0.1, 0.2: {share}", flush=True)
@@ -121,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"fit": {"target": "nominal stabiliser rollout value", "rollouts": args.rollouts,
                     "steps": args.steps, "lr": args.lr, "lr_end": args.lr_end, "over": args.over,
                     "dt": args.dt, "seed": args.seed,
-                    "final_loss": losses[-1] if losses else None, "from": str(args.init)}}
+                    "final_loss": losses[-1] if losses else None, "from": str(args.init),
+                    "adversary": None if adversary is None else {
+                        "kind": "best response to a value", "model": str(args.adversary),
+                        "sha256": adversary.fingerprint()}}}
     earlier = (vf.metadata or {}).get("fit")
     if earlier is not None:  # a fit continued from an earlier fit keeps that one's record
         meta["fit"]["continues"] = earlier

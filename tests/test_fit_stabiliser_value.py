@@ -72,3 +72,29 @@ def test_a_continued_fit_keeps_the_earlier_fits_record(tmp_path):
     fit = load_value_function(second).metadata["fit"]
     assert fit["rollouts"] == 400 and fit["lr_end"] == 1e-6 and fit["seed"] == 2
     assert fit["continues"]["rollouts"] == 500 and "continues" not in fit["continues"]
+
+
+class _UpwardGradient:
+    """A stand-in adversary whose value grows with the climb rate only: ``grad = e_vz``, so the
+    wind's best response pushes down (``d_z = -wind``)."""
+
+    def value_and_gradient(self, x, tau):
+        g = torch.zeros_like(x)
+        g[:, 4] = 1.0
+        return torch.zeros(x.shape[0]), g
+
+
+def test_the_adversary_wind_pushes_the_hover_towards_the_floor():
+    calm, windy = make_system("quadrotor2d"), make_system("quadrotor2d", wind=0.3)
+    x0 = torch.tensor([[-1.5, 0.35, 0.0, 0.0, -0.8, 0.0]])  # sinking, 0.35 m above the floor
+    mod = _script()
+    J_calm = mod.stabiliser_value(calm, x0, 400, 0.0025)
+    J_wind = mod.stabiliser_value(windy, x0, 400, 0.0025, adversary=_UpwardGradient())
+    d = windy.optimal_disturbance(x0, _UpwardGradient().value_and_gradient(x0, 1.0)[1])
+    assert float(d[0, 1]) == pytest.approx(-0.3)
+    assert torch.equal(J_wind[:, 0], J_calm[:, 0])
+    assert float(J_wind[0, -1]) < float(J_calm[0, -1]) - 1e-3  # the floor comes closer
+    with pytest.raises(ValueError, match="needs an adversary"):
+        mod.stabiliser_value(windy, x0, 4, 0.0025)
+    with pytest.raises(ValueError, match="takes none"):
+        mod.stabiliser_value(calm, x0, 4, 0.0025, adversary=_UpwardGradient())
