@@ -40,13 +40,16 @@ from training.io import load_value_function, save_value_function  # noqa: E402
 
 
 def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float, adversary=None,
-                     chunk: int = 100_000) -> torch.Tensor:
+                     chunk: int = 100_000, hold: int = 1) -> torch.Tensor:
     """``J[i, k] = min_{j <= k} l(x_j)`` along the Euler rollout of the nominal stabiliser from
     ``x0[i]``: ``[n, d] -> [n, steps + 1]``. On a system with a disturbance input, ``adversary``
     (a value function of the same state space) blows its best response to that value,
     ``d_j = d*(x_j, grad V_adv(x_j, T))`` (``ControlAffineSystem.optimal_disturbance``), a
     feedback that does not depend on time, so that ``J[:, k]`` is the value of the horizon
-    ``k dt`` under it."""
+    ``k dt`` under it. ``hold`` keeps each best response for that many steps (the adversary's
+    gradient is most of the cost: ``hold = 8`` is a wind redrawn every 20 ms at ``dt = 2.5`` ms)."""
+    if hold < 1:
+        raise ValueError(f"hold must be >= 1 step, got {hold}")
     if (adversary is None) != (system.disturbance_set is None):
         raise ValueError("a system with a disturbance input needs an adversary, and one without "
                          f"takes none ({system.name}, wind {getattr(system, 'wind', None)})")
@@ -56,9 +59,9 @@ def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float, adversary=
         with torch.no_grad():
             m = system.target(x)
         J[a:a + chunk, 0] = m
+        d = None
         for k in range(steps):
-            d = None
-            if adversary is not None:
+            if adversary is not None and k % hold == 0:
                 _, grad = adversary.value_and_gradient(x, system.horizon)
                 d = system.optimal_disturbance(x, grad.detach())
             with torch.no_grad():
@@ -120,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--adversary", default=None,
                    help="value function whose best response blows the wind in the rollouts "
                         "(needed when the system has a wind)")
+    p.add_argument("--adversary-hold", type=int, default=1, metavar="STEPS",
+                   help="keep each best response of the adversary for this many steps")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -140,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in (s.domain_low, s.domain_high))
     x0 = lo + (hi - lo) * torch.rand(args.rollouts, len(lo))
     t0 = time.perf_counter()
-    J = stabiliser_value(s, x0, K, args.dt, adversary)
+    J = stabiliser_value(s, x0, K, args.dt, adversary, hold=args.adversary_hold)
     share = [round(float((J[:, -1] > c).float().mean()), 4) for c in (0.0, 0.05, 0.1, 0.2)]
     print(f"{args.rollouts} rollouts of {K} steps in {time.perf_counter() - t0:.0f} s; share of "
           f"the domain with J(x, T) > 0, 0.05, 0.1, 0.2: {share}", flush=True)
@@ -153,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                     "final_loss": losses[-1] if losses else None, "from": str(args.init),
                     "adversary": None if adversary is None else {
                         "kind": "best response to a value", "model": str(args.adversary),
+                        "hold_steps": args.adversary_hold,
                         "sha256": adversary.fingerprint()}}}
     earlier = (vf.metadata or {}).get("fit")
     if earlier is not None:  # a fit continued from an earlier fit keeps that one's record

@@ -94,6 +94,11 @@ def test_the_adversary_wind_pushes_the_hover_towards_the_floor():
     assert float(d[0, 1]) == pytest.approx(-0.3)
     assert torch.equal(J_wind[:, 0], J_calm[:, 0])
     assert float(J_wind[0, -1]) < float(J_calm[0, -1]) - 1e-3  # the floor comes closer
+    # a constant gradient gives a constant wind, so holding it changes nothing
+    held = mod.stabiliser_value(windy, x0, 400, 0.0025, adversary=_UpwardGradient(), hold=400)
+    assert torch.equal(held, J_wind)
+    with pytest.raises(ValueError, match="hold must be"):
+        mod.stabiliser_value(windy, x0, 4, 0.0025, adversary=_UpwardGradient(), hold=0)
     with pytest.raises(ValueError, match="needs an adversary"):
         mod.stabiliser_value(windy, x0, 4, 0.0025)
     with pytest.raises(ValueError, match="takes none"):
