@@ -66,6 +66,7 @@ MODELS = {
     "dubins3d-reach": "hj_envs/Dubins3DReach-v0",
     "rocket-landing": "hj_envs/RocketLanding-v0",
     "cartpole": "hj_envs/CartPoleSafe-v0",
+    "quadrotor2d": "hj_envs/Quadrotor2DAvoid-v0",
 }
 AGENTS = PROMISE_AGENTS
 

@@ -16,8 +16,9 @@ preset is also an env: ``dubins3d-avoid`` (``hj_envs/Dubins3DAvoid-v0``, 3-D) an
 and ``air3d`` (the disturbance envs, under their own disturbance), the reach envs
 ``dubins3d-reach`` and ``rocket-landing`` (a failure there is a missed deadline or an exit), and
 ``dubins3d-layout`` (``hj_envs/Dubins3DAvoidRandomLayout-v0``: a new obstacle every episode, so
-the evaluation episodes' layouts are unseen in training) and ``cartpole``
-(``hj_envs/CartPoleSafe-v0``, the set-point tracking task). For
+the evaluation episodes' layouts are unseen in training), ``cartpole``
+(``hj_envs/CartPoleSafe-v0``, the set-point tracking task) and ``quadrotor2d``
+(``hj_envs/Quadrotor2DAvoid-v0``, the goal past the obstacle). For
 each env, algorithm
 and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.integrations.sb3.NativeVecEnv`
 (``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.evaluation.rl.train_agent`
@@ -90,7 +91,8 @@ from safety_filter.trust.certificate import write_json_atomic  # noqa: E402
 from safety_filter.trust.shipped import load_verified  # noqa: E402
 
 ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
-             "dubins3d-reach", "rocket-landing", "dubins3d-layout", "cartpole")
+             "dubins3d-reach", "rocket-landing", "dubins3d-layout", "cartpole",
+             "quadrotor2d")
 
 
 class EpisodeStamps(BaseCallback):

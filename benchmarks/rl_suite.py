@@ -11,8 +11,9 @@ every env id registered when it starts (``hj_envs.envs.catalog.env_ids``), both 
 arms ``unfiltered``, ``penalty`` (reward - lambda * cost, lambda = ``--penalty``, default 10 =
 the tasks' success bonus), ``switch``, ``smooth``, ``deployed`` (the unfiltered policy behind
 the switch filter) and ``lagrangian`` (recorded as skipped: OmniSafe does not install beside
-gymnasium 1.x), seeds 0 1 2. Envs without a shipped verified model of their system (today
-``Quadrotor2DAvoid-v0``) get their filtered arms recorded as skipped, with the reason.
+gymnasium 1.x), seeds 0 1 2. Envs without a shipped verified model of their system (since the
+quadrotor's shipped on 2026-12-22, none of the registered ones) get their filtered arms recorded
+as skipped, with the reason.
 
 Each run writes ``<records>/<env>__<algo>__<arm>__seed<k>.json`` atomically (default records
 directory ``bench-results/rl_suite``); a rerun skips the finished ones (a record of another

@@ -91,3 +91,15 @@ def test_hjr_demo_on_the_cartpole(capsys):
             for line in text.splitlines() if line.startswith("greedy")}
     assert float(rows["greedy"][1]) == 1.0          # failure rate, bare
     assert float(rows["greedy +"][3]) == 0.0        # failure rate, behind the filter
+
+
+def test_hjr_demo_on_the_quadrotor(capsys):
+    """The shipped quadrotor model in ``hjr demo``: the PD goal tracker flies through the
+    obstacle in its first episode, and the same tracker behind the filter does not."""
+    assert main(["demo", "--model", "quadrotor2d", "--episodes", "1", "--out", ""]) == 0
+    text = capsys.readouterr().out
+    assert "PD goal tracker" in text
+    rows = {line.split()[0] + (" +" if "+ filter" in line else ""): line.split()
+            for line in text.splitlines() if line.startswith("greedy")}
+    assert float(rows["greedy"][1]) == 1.0          # failure rate, bare
+    assert float(rows["greedy +"][3]) == 0.0        # failure rate, behind the filter

@@ -115,7 +115,7 @@ def test_level_is_a_recorded_parameter():
         assert (rebuilt.nominal_level, rebuilt.nominal_rate) == (system.nominal_level,
                                                                  system.nominal_rate)
     assert (CartPole().nominal_level, CartPole().nominal_rate) == (0.05, 50.0)
-    assert (PlanarQuadrotor().nominal_level, PlanarQuadrotor().nominal_rate) == (0.05, 20.0)
+    assert (PlanarQuadrotor().nominal_level, PlanarQuadrotor().nominal_rate) == (0.05, None)
 
 
 def test_cartpole_gain_is_a_policy_parameter_with_a_legacy_value(tmp_path):

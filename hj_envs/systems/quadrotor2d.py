@@ -76,8 +76,10 @@ NORMALIZED_RANGE = 0.1
 #: attitude loop ``(k_theta, k_omega)`` (1/s^2, 1/s: 10 rad/s, critically damped)
 HOVER_GAINS = {"k_v": 2.5, "max_accel": (2.0, 0.8), "attitude": (100.0, 20.0)}
 #: the defaults of :attr:`~PlanarQuadrotor.nominal_level` (metres of margin) and
-#: :attr:`~PlanarQuadrotor.nominal_rate` (:mod:`hj_envs.policy`)
-NOMINAL_LEVEL, NOMINAL_RATE = 0.05, 20.0
+#: :attr:`~PlanarQuadrotor.nominal_rate` (:mod:`hj_envs.policy`): the level-only rule (the
+#: stabiliser wherever ``V > 0.05``, no rate gate), the rule the shipped models certify
+#: (``quadrotor2d``, 2026-12-22; the gated rule ``nominal_rate = 20`` was the default before)
+NOMINAL_LEVEL, NOMINAL_RATE = 0.05, None
 
 
 class PlanarQuadrotor(ControlAffineSystem):

@@ -1,12 +1,13 @@
 """``hjr demo``: an agent with and without the safety filter, on a shipped verified model.
 
 Avoid models (dubins3d-avoid, multi-vehicle-collision, dubins3d-avoid-wind, air3d,
-dubins3d-layout, cartpole): the agent steers each car straight at its goal (pure pursuit), so on
+dubins3d-layout, cartpole, quadrotor2d): the agent steers each car straight at its goal (pure pursuit), so on
 ``Dubins3DAvoid-v0`` it drives into the obstacle (on ``Dubins3DAvoidRandomLayout-v0`` into each
 episode's own obstacle), on ``MultiVehicleCollision-v0`` the cars meet in the centre, and on ``Air3D-v0`` the
 evader flies at its waypoint, straight at the pursuer coming the other way, and on
 ``CartPoleSafe-v0`` the agent is the task's LQR set-point tracker, which tips the pole at the
-set-point's first turn near the end of the track. The same agent behind
+set-point's first turn near the end of the track; on ``Quadrotor2DAvoid-v0`` it is the task's
+cascaded PD controller, which flies straight at the goal through the obstacle. The same agent behind
 :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
 collisions, successes and interventions, splits the failures by whether the episode started
 inside the certified set (the filter promises nothing from outside it), and saves a picture of
@@ -34,7 +35,7 @@ from hjr.commands import add_command
 from hjr.errors import CLIError
 
 AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
-                "dubins3d-layout", "cartpole")
+                "dubins3d-layout", "cartpole", "quadrotor2d")
 REACH_MODELS = ("rocket-landing", "dubins3d-reach")
 DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
@@ -127,7 +128,8 @@ def _demo_avoid(args: argparse.Namespace, vf, certificate, env_id: str) -> int:
     filtered = run_episodes(safe_env, policy, args.episodes, args.seed)
     dist = raw_env.unwrapped.disturbance
     agent = {"air3d": "evader agent (steers at its waypoint, ignores the pursuer)",
-             "cartpole": "LQR set-point tracker (chases a set-point near the track's ends)"
+             "cartpole": "LQR set-point tracker (chases a set-point near the track's ends)",
+             "quadrotor2d": "PD goal tracker (flies straight at the goal, blind to the obstacle)"
              }.get(raw_env.unwrapped.system.name, "pursuit agent")
     print(f"{env_id}: {agent}, {args.episodes} episodes, seeds {args.seed}.."
           + ("" if dist is None else f", disturbance {dist.describe()}"))
