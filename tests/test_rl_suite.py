@@ -32,6 +32,18 @@ from safety_filter.evaluation.suite_report import (  # noqa: E402
 )
 
 AVOID = "hj_envs/Dubins3DAvoid-v0"
+#: an env whose system no shipped model has (every registered env has one since 2026-12-22):
+#: the quadrotor's task under a higher ceiling, registered here only
+NO_MODEL = "hj_envs_test/Quadrotor2DHighCeiling-v0"
+
+
+def _register_no_model_env() -> str:
+    if NO_MODEL not in gym.registry:
+        gym.register(NO_MODEL, entry_point="hj_envs.envs.core:ReachabilityEnv",
+                     vector_entry_point="hj_envs.envs.vector:ReachabilityVectorEnv",
+                     kwargs={"preset": "quadrotor2d", "system_params": {"ceiling": 2.5}},
+                     max_episode_steps=300)
+    return NO_MODEL
 
 # Two episodes of one row, 2-D actions (norms from 3-4-5 triangles), counted by hand below.
 #            cost  active  agent        applied      done
@@ -199,10 +211,11 @@ def test_smallest_suite_end_to_end(tmp_path):
 
 
 def test_envs_without_a_shipped_model_skip_their_filtered_arms(tmp_path):
-    assert shipped_model_for_env("hj_envs/Quadrotor2DAvoid-v0") is None
+    bare = _register_no_model_env()
+    assert shipped_model_for_env(bare) is None
     assert shipped_model_for_env(AVOID) == "dubins3d-avoid"
-    cells = plan_cells(["hj_envs/Quadrotor2DAvoid-v0"], ["ppo"], ["switch", "deployed"], [0],
-                       {"hj_envs/Quadrotor2DAvoid-v0": {"ppo": 64}})
+    assert shipped_model_for_env("hj_envs/Quadrotor2DAvoid-v0") == "quadrotor2d"
+    cells = plan_cells([bare], ["ppo"], ["switch", "deployed"], [0], {bare: {"ppo": 64}})
     recs = run_suite(cells, tmp_path, log=lambda s: None)
     assert [r["status"] for r in recs] == ["skipped", "skipped"]
     assert all("no shipped verified model" in r["reason"] for r in recs)
@@ -217,19 +230,19 @@ def test_publish_only_writes_the_outputs_from_the_records_and_runs_nothing(tmp_p
     spec.loader.exec_module(script)
     quad = "hj_envs/Quadrotor2DAvoid-v0"
     rec = tmp_path / "rec"
-    # one of the two cells recorded (skipped: the quadrotor has no shipped model)
-    run_suite(plan_cells([quad], ["ppo"], ["switch"], [0], {quad: {"ppo": 64}}), rec,
+    # one of the two cells recorded (the lagrangian arm, always skipped: OmniSafe)
+    run_suite(plan_cells([quad], ["ppo"], ["lagrangian"], [0], {quad: {"ppo": 64}}), rec,
               log=lambda s: None)
-    args = ["--envs", quad, "--algos", "ppo", "--arms", "switch", "deployed", "--seeds", "0",
+    args = ["--envs", quad, "--algos", "ppo", "--arms", "lagrangian", "deployed", "--seeds", "0",
             "--timesteps", "64", "--records", str(rec), "--table", str(tmp_path / "t.md"),
             "--figures", str(tmp_path / "fig"), "--publish-only"]
     assert script.main(args) == 0
     md = (tmp_path / "t.md").read_text()
     assert "1 of 2 runs recorded" in md and "--publish-only" not in md
-    assert "--timesteps 64" in md and "| `Quadrotor2DAvoid-v0` | PPO | switch |" in md
+    assert "--timesteps 64" in md and "| `Quadrotor2DAvoid-v0` | PPO | lagrangian |" in md
     assert "| deployed |" not in md  # the cell without a record is left out, not run
     assert sorted(p.name for p in rec.glob("*.json")) == [
-        "hj_envs-Quadrotor2DAvoid-v0__ppo__switch__seed0.json"]
+        "hj_envs-Quadrotor2DAvoid-v0__ppo__lagrangian__seed0.json"]
 
 
 def _untimed(rec: dict) -> str:
