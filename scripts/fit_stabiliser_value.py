@@ -35,6 +35,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hj_envs.integrators import step_tensor  # noqa: E402
 from hj_envs.systems import make_system  # noqa: E402
 from training.io import load_value_function, save_value_function  # noqa: E402
 
@@ -65,7 +66,7 @@ def stabiliser_value(system, x0: torch.Tensor, steps: int, dt: float, adversary=
                 _, grad = adversary.value_and_gradient(x, system.horizon)
                 d = system.optimal_disturbance(x, grad.detach())
             with torch.no_grad():
-                x = x + dt * system.dynamics(x, system.nominal_control(x), d)
+                x = step_tensor(system, x, system.nominal_control(x), dt, "euler", d)
                 m = torch.minimum(m, system.target(x))
             J[a:a + chunk, k + 1] = m
     return J
@@ -142,8 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     K = int(round(s.horizon / args.dt))
     if abs(K * args.dt - s.horizon) > 1e-9 * s.horizon:
         raise ValueError(f"--dt {args.dt} does not divide the horizon {s.horizon}")
-    lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in (s.domain_low, s.domain_high))
-    x0 = lo + (hi - lo) * torch.rand(args.rollouts, len(lo))
+    x0 = s.sample_domain(args.rollouts)  # the global generator, seeded by --seed above
     t0 = time.perf_counter()
     J = stabiliser_value(s, x0, K, args.dt, adversary, hold=args.adversary_hold)
     share = [round(float((J[:, -1] > c).float().mean()), 4) for c in (0.0, 0.05, 0.1, 0.2)]

@@ -81,24 +81,15 @@ def test_hjr_demo_games_split_failures_by_certified_start(model, capsys):
     assert f_raw <= n_in and f_raw <= round(float(rows["greedy"][1]) * n)
 
 
-def test_hjr_demo_on_the_cartpole(capsys):
-    """The shipped cart-pole model in ``hjr demo``: the task's LQR tracker tips the pole in its
-    first episode, and the same tracker behind the filter finishes it with the pole up."""
-    assert main(["demo", "--model", "cartpole", "--episodes", "1", "--out", ""]) == 0
+@pytest.mark.parametrize("model, agent", [("cartpole", "LQR set-point tracker"),
+                                          ("quadrotor2d", "PD goal tracker")])
+def test_hjr_demo_on_the_classics(model, agent, capsys):
+    """The shipped classics in ``hjr demo``: the task's greedy agent (the cart-pole's LQR tracker
+    tips the pole, the quadrotor's PD tracker flies through the obstacle) fails its first
+    episode, and the same agent behind the filter finishes it."""
+    assert main(["demo", "--model", model, "--episodes", "1", "--out", ""]) == 0
     text = capsys.readouterr().out
-    assert "LQR set-point tracker" in text
-    rows = {line.split()[0] + (" +" if "+ filter" in line else ""): line.split()
-            for line in text.splitlines() if line.startswith("greedy")}
-    assert float(rows["greedy"][1]) == 1.0          # failure rate, bare
-    assert float(rows["greedy +"][3]) == 0.0        # failure rate, behind the filter
-
-
-def test_hjr_demo_on_the_quadrotor(capsys):
-    """The shipped quadrotor model in ``hjr demo``: the PD goal tracker flies through the
-    obstacle in its first episode, and the same tracker behind the filter does not."""
-    assert main(["demo", "--model", "quadrotor2d", "--episodes", "1", "--out", ""]) == 0
-    text = capsys.readouterr().out
-    assert "PD goal tracker" in text
+    assert agent in text
     rows = {line.split()[0] + (" +" if "+ filter" in line else ""): line.split()
             for line in text.splitlines() if line.startswith("greedy")}
     assert float(rows["greedy"][1]) == 1.0          # failure rate, bare
