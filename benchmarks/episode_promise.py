@@ -67,6 +67,7 @@ MODELS = {
     "rocket-landing": "hj_envs/RocketLanding-v0",
     "cartpole": "hj_envs/CartPoleSafe-v0",
     "quadrotor2d": "hj_envs/Quadrotor2DAvoid-v0",
+    "quadrotor2d-wind": "hj_envs/Quadrotor2DAvoidWind-v0",
 }
 AGENTS = PROMISE_AGENTS
 

@@ -18,7 +18,8 @@ and ``air3d`` (the disturbance envs, under their own disturbance), the reach env
 ``dubins3d-layout`` (``hj_envs/Dubins3DAvoidRandomLayout-v0``: a new obstacle every episode, so
 the evaluation episodes' layouts are unseen in training), ``cartpole``
 (``hj_envs/CartPoleSafe-v0``, the set-point tracking task) and ``quadrotor2d``
-(``hj_envs/Quadrotor2DAvoid-v0``, the goal past the obstacle). For
+(``hj_envs/Quadrotor2DAvoid-v0``, the goal past the obstacle; ``quadrotor2d-wind``,
+``hj_envs/Quadrotor2DAvoidWind-v0``, the same in a random gust). For
 each env, algorithm
 and seed it trains an SB3 agent (``MlpPolicy``) through :class:`safety_filter.integrations.sb3.NativeVecEnv`
 (``--n-envs`` rows, row ``i`` seeded ``seed + i``) with :func:`safety_filter.evaluation.rl.train_agent`
@@ -92,7 +93,7 @@ from safety_filter.trust.shipped import load_verified  # noqa: E402
 
 ENV_NAMES = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
              "dubins3d-reach", "rocket-landing", "dubins3d-layout", "cartpole",
-             "quadrotor2d")
+             "quadrotor2d", "quadrotor2d-wind")
 
 
 class EpisodeStamps(BaseCallback):

@@ -82,10 +82,12 @@ def test_hjr_demo_games_split_failures_by_certified_start(model, capsys):
 
 
 @pytest.mark.parametrize("model, agent", [("cartpole", "LQR set-point tracker"),
-                                          ("quadrotor2d", "PD goal tracker")])
+                                          ("quadrotor2d", "PD goal tracker"),
+                                          ("quadrotor2d-wind", "PD goal tracker")])
 def test_hjr_demo_on_the_classics(model, agent, capsys):
     """The shipped classics in ``hjr demo``: the task's greedy agent (the cart-pole's LQR tracker
-    tips the pole, the quadrotor's PD tracker flies through the obstacle) fails its first
+    tips the pole, the quadrotor's PD tracker flies through the obstacle, calm or in a random
+    gust) fails its first
     episode, and the same agent behind the filter finishes it."""
     assert main(["demo", "--model", model, "--episodes", "1", "--out", ""]) == 0
     text = capsys.readouterr().out

@@ -46,6 +46,8 @@ ENV_PRESETS: dict[str, tuple[str, Callable[[ControlAffineSystem], Task], str]] =
     "dubins3d-layout": ("dubins3d-layout", Dubins3DLayoutGoalTask,
                         "hj_envs/Dubins3DAvoidRandomLayout-v0"),
     "quadrotor2d": ("quadrotor2d", Quadrotor2DGoalTask, "hj_envs/Quadrotor2DAvoid-v0"),
+    "quadrotor2d-wind": ("quadrotor2d-wind", Quadrotor2DGoalTask,
+                         "hj_envs/Quadrotor2DAvoidWind-v0"),
 }
 
 
@@ -54,6 +56,8 @@ ENV_DEFAULTS: dict[str, dict] = {
     # the windy car blows a random wind unless told otherwise (disturbance="none" is the calm car
     # with the windy car's model; "adversarial" the shipped model's best response)
     "dubins3d-avoid-wind": {"disturbance": "random"},
+    # the windy quadrotor likewise: a random gust within the certified bound (0.3 m/s^2 per axis)
+    "quadrotor2d-wind": {"disturbance": "random"},
     # the pursuer chases (pure pursuit) unless told otherwise ("random", "adversarial", ...)
     "air3d": {"disturbance": "pursuit"},
 }

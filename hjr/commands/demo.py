@@ -1,13 +1,15 @@
 """``hjr demo``: an agent with and without the safety filter, on a shipped verified model.
 
 Avoid models (dubins3d-avoid, multi-vehicle-collision, dubins3d-avoid-wind, air3d,
-dubins3d-layout, cartpole, quadrotor2d): the agent steers each car straight at its goal (pure pursuit), so on
+dubins3d-layout, cartpole, quadrotor2d, quadrotor2d-wind): the agent steers each car straight at
+its goal (pure pursuit), so on
 ``Dubins3DAvoid-v0`` it drives into the obstacle (on ``Dubins3DAvoidRandomLayout-v0`` into each
 episode's own obstacle), on ``MultiVehicleCollision-v0`` the cars meet in the centre, and on ``Air3D-v0`` the
 evader flies at its waypoint, straight at the pursuer coming the other way, and on
 ``CartPoleSafe-v0`` the agent is the task's LQR set-point tracker, which tips the pole at the
 set-point's first turn near the end of the track; on ``Quadrotor2DAvoid-v0`` it is the task's
-cascaded PD controller, which flies straight at the goal through the obstacle. The same agent behind
+cascaded PD controller, which flies straight at the goal through the obstacle (on
+``Quadrotor2DAvoidWind-v0`` in a random gust of up to 0.3 m/s^2 per axis). The same agent behind
 :class:`~safety_filter.integrations.wrapper.SafetyFilterWrapper` is run on the same seeds; the command prints
 collisions, successes and interventions, splits the failures by whether the episode started
 inside the certified set (the filter promises nothing from outside it), and saves a picture of
@@ -35,7 +37,7 @@ from hjr.commands import add_command
 from hjr.errors import CLIError
 
 AVOID_MODELS = ("dubins3d-avoid", "multi-vehicle-collision", "dubins3d-avoid-wind", "air3d",
-                "dubins3d-layout", "cartpole", "quadrotor2d")
+                "dubins3d-layout", "cartpole", "quadrotor2d", "quadrotor2d-wind")
 REACH_MODELS = ("rocket-landing", "dubins3d-reach")
 DEMO_MODELS = AVOID_MODELS + REACH_MODELS
 
@@ -261,7 +263,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shipped verified model (and its env); default dubins3d-avoid")
     p.add_argument("--disturbance", default=None,
                    choices=("none", "random", "adversarial", "pursuit"),
-                   help="models with a disturbance input (dubins3d-avoid-wind, air3d): the env's "
+                   help="models with a disturbance input (dubins3d-avoid-wind, air3d, "
+                        "quadrotor2d-wind): the env's "
                         "disturbance (default the env's own: random for the wind, pursuit for "
                         "Air3D; adversarial: the best response to the shipped model)")
     p.add_argument("--agent", default=None, choices=("random", "zero"),
