@@ -18,14 +18,19 @@ out states from which its value-induced policy ``pi_V`` does not fail. Each roun
          + mean relu(min(J, c) - V(h, T))              h: held band states (J > 0), lifted to <= c
          + w_d mean relu(V(f, T) - t(f))               f: failing states, t = J in the learned
                                                          set, t = V_0(f, T) in the band (do not rise)
+         + w_c mean relu(V(k, T) - max(V_s(k, T), c))  k: every band candidate so far and the
+                                                         uniform points: nothing rises past c
 
-   with ``V_0`` the round's starting network. A successful rollout is a sound lower bound,
-   ``V*(h, T) >= J(h) > 0`` (the policy is one admissible control), so the lift target
-   ``min(J, c) <= J`` never claims more than a rollout showed. The ceiling ``c`` keeps the lifted
-   states below the certificate's level (the cart-pole's ``delta-hat`` is 0.037): they join the
-   learned set but not the certified one, so a verification finds them only if the lift also
-   raised a neighbour that fails above the level. Failed rows of every round are kept (newest
-   last) and held rows too, so a later round does not forget an earlier round's corner.
+   with ``V_0`` the round's starting network and ``V_s`` the source network. A successful
+   rollout is a sound lower bound, ``V*(h, T) >= J(h) > 0`` (the policy is one admissible
+   control), so the lift target ``min(J, c) <= J`` never claims more than a rollout showed. The
+   ceiling ``c`` keeps the lifted states below the certificate's level (the cart-pole's
+   ``delta-hat`` is 0.037): they join the learned set but not the certified one. Without the cap
+   term the lift carries neighbours far past the level (cart-pole, ``c = 0.01``: after one round
+   129 of 40,000 learned-set probes failed, values up to 0.29); the cap keeps every state the
+   source network put at or below ``c`` (band candidates, uniform points) at or below ``c``.
+   Failed rows of every round are kept (newest last) and held rows too, so a later round does
+   not forget an earlier round's corner.
 
 The script certifies nothing; run ``hjr verify`` on the result. Every round's network is saved
 (``OUT/rounds/round-RRR``, the last one also as ``OUT/model.json``) with the round's counts in
@@ -77,7 +82,14 @@ def lift_loss(v: torch.Tensor, J: torch.Tensor, ceiling: float) -> torch.Tensor:
     return torch.relu(torch.clamp(J, max=float(ceiling)) - v).mean()
 
 
-def train_round(vf, held_x, held_J, fail_x, fail_t, config, g: torch.Generator) -> dict:
+def cap_loss(v: torch.Tensor, v_source: torch.Tensor, ceiling: float) -> torch.Tensor:
+    """``mean relu(V - max(V_s, c))``: ``[B], [B] -> []`` (no state rises past the ceiling
+    unless the source network already put it there)."""
+    return torch.relu(v - torch.clamp(v_source, min=float(ceiling))).mean()
+
+
+def train_round(vf, source, held_x, held_J, fail_x, fail_t, cap_x, cap_v, config,
+                g: torch.Generator) -> dict:
     """``config.steps`` Adam steps on the loss of the module docstring; returns the means of
     the last tenth of the steps."""
     s, T = vf.system, float(vf.system.horizon)
@@ -85,7 +97,9 @@ def train_round(vf, held_x, held_J, fail_x, fail_t, config, g: torch.Generator) 
     for q in anchor.net.parameters():
         q.requires_grad_(False)
     opt = torch.optim.Adam(vf.net.parameters(), lr=config.lr)
-    tail, sums = max(1, config.steps // 10), {"anchor": 0.0, "lift": 0.0, "down": 0.0}
+    tail = max(1, config.steps // 10)
+    sums = {"anchor": 0.0, "lift": 0.0, "down": 0.0, "cap": 0.0}
+    full_T = torch.full((config.points,), T)
     for step in range(config.steps):
         for group in opt.param_groups:
             group["lr"] = config.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * step / config.steps)))
@@ -96,6 +110,15 @@ def train_round(vf, held_x, held_J, fail_x, fail_t, config, g: torch.Generator) 
         a = (vf.value(u, tu, grad=True) - v_ref).abs().mean()
         loss = config.anchor_weight * a
         parts = {"anchor": a}
+        if config.cap_weight > 0:
+            with torch.no_grad():
+                u_v = source.value(u, full_T)
+            j = torch.randint(cap_x.shape[0], (config.rows,), generator=g)
+            c = 0.5 * (cap_loss(vf.value(u, full_T, grad=True), u_v, config.ceiling)
+                       + cap_loss(vf.value(cap_x[j], full_T[:1].expand(config.rows), grad=True),
+                                  cap_v[j], config.ceiling))
+            loss = loss + config.cap_weight * c
+            parts["cap"] = c
         for key, x, t in (("lift", held_x, held_J), ("down", fail_x, fail_t)):
             if x.shape[0] == 0:
                 continue
@@ -133,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rows", type=int, default=2000, help="held and failed rows per step, each")
     p.add_argument("--anchor-weight", type=float, default=10.0)
     p.add_argument("--down-weight", type=float, default=1.0)
+    p.add_argument("--cap-weight", type=float, default=10.0)
     p.add_argument("--dt", type=float, default=0.0025, help="rollout step (the verifier's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -141,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if not (args.band > 0 and args.ceiling > 0 and args.lr > 0 and args.anchor_weight >= 0
-            and args.down_weight >= 0 and args.dt > 0):
+            and args.down_weight >= 0 and args.cap_weight >= 0 and args.dt > 0):
         p.error("--band, --ceiling, --lr and --dt must be > 0, the weights >= 0")
     torch.set_num_threads(max(1, args.threads))
     from safety_filter.verification.rollout import RolloutConfig, rollout
@@ -153,13 +177,16 @@ def main(argv: list[str] | None = None) -> int:
     done = len(log["rounds"])
     src = out / "rounds" / f"round-{done:03d}" if done else Path(args.model)
     vf = load_value_function(src)
+    source = load_value_function(args.model)
+    for q in source.net.parameters():
+        q.requires_grad_(False)
     s, T = vf.system, float(vf.system.horizon)
     if s.mode != "avoid" or s.disturbance_set is not None:
         p.error(f"{s.name}: avoid systems without a disturbance input only")
     pool_path = out / "pool.pt"
     pool = torch.load(pool_path) if pool_path.is_file() else {
         k: torch.zeros(0, s.state_dim) if k.endswith("x") else torch.zeros(0)
-        for k in ("held_x", "held_J", "fail_x", "fail_t")}
+        for k in ("held_x", "held_J", "fail_x", "fail_t", "cap_x", "cap_v")}
     cfg = RolloutConfig(dt=args.dt)
     for r in range(done, args.rounds):
         t0 = time.perf_counter()
@@ -176,13 +203,17 @@ def main(argv: list[str] | None = None) -> int:
         pool["held_J"] = torch.cat([pool["held_J"], J[held]])
         pool["fail_x"] = torch.cat([pool["fail_x"], x[failed]])
         pool["fail_t"] = torch.cat([pool["fail_t"], torch.where(in_band, v0, J)[failed]])
+        with torch.no_grad():
+            vs = source.value(band, torch.full((band.shape[0],), T))
+        pool["cap_x"] = torch.cat([pool.get("cap_x", torch.zeros(0, s.state_dim)), band])
+        pool["cap_v"] = torch.cat([pool.get("cap_v", torch.zeros(0)), vs])
         t1 = time.perf_counter()
         print(f"round {r}: band {band.shape[0]}, held {int(held.sum())}; learned-set probes "
               f"{inner.shape[0]}, failed {int((failed & ~in_band).sum())} (top value "
               f"{float(v0[failed & ~in_band].max()) if (failed & ~in_band).any() else float('nan'):.4f}); "
               f"rollouts {t1 - t0:.0f} s", flush=True)
-        parts = train_round(vf, pool["held_x"], pool["held_J"], pool["fail_x"], pool["fail_t"],
-                            args, g)
+        parts = train_round(vf, source, pool["held_x"], pool["held_J"], pool["fail_x"],
+                            pool["fail_t"], pool["cap_x"], pool["cap_v"], args, g)
         save_value_function(vf, out / "rounds" / f"round-{r + 1:03d}",
                             metadata={"lift_round": r + 1, "lift_source": str(args.model)})
         torch.save(pool, pool_path)

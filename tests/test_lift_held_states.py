@@ -43,6 +43,26 @@ def test_lift_loss_by_hand():
     assert lift.lift_loss(v, J, 0.1).item() == pytest.approx((0.03 + 0.0 + 0.2) / 3)
 
 
+def test_cap_loss_by_hand():
+    v = torch.tensor([0.3, 0.05, -0.2])
+    vs = torch.tensor([0.4, -0.1, -0.3])
+    # limits max(V_s, 0.02) = 0.4, 0.02, 0.02: excesses 0, 0.03, 0
+    assert lift.cap_loss(v, vs, 0.02).item() == pytest.approx(0.03 / 3)
+
+
+def test_the_cap_holds_band_states_below_the_ceiling(model, tmp_path):
+    """With ``--cap-weight 0`` the lift carries band states past ``c``; the cap pulls them back."""
+    excess = {}
+    for w in ("0", "30"):
+        out = tmp_path / f"cap-{w}"
+        assert lift.main([str(model), "--out", str(out), "--rounds", "1", *ARGS,
+                          "--cap-weight", w]) == 0
+        pool = torch.load(out / "pool.pt")
+        v1 = load_value_function(out).value(pool["cap_x"], torch.ones(pool["cap_x"].shape[0]))
+        excess[w] = lift.cap_loss(v1.detach(), pool["cap_v"], 0.05).item()
+    assert excess["30"] < 0.5 * excess["0"]
+
+
 def test_draw_stays_in_the_band(model):
     vf = load_value_function(model)
     x = lift.draw(vf, 500, -0.5, 0.0, torch.Generator().manual_seed(1), batch=2000)
