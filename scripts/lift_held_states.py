@@ -24,11 +24,14 @@ out states from which its value-induced policy ``pi_V`` does not fail. Each roun
    with ``V_0`` the round's starting network and ``V_s`` the source network. A successful
    rollout is a sound lower bound, ``V*(h, T) >= J(h) > 0`` (the policy is one admissible
    control), so the lift target ``min(J, c) <= J`` never claims more than a rollout showed. The
-   ceiling ``c`` keeps the lifted states below the certificate's level (the cart-pole's
-   ``delta-hat`` is 0.037): they join the learned set but not the certified one. Without the cap
+   ceiling ``c`` is meant to keep the lifted states below the certificate's level (the cart-pole's
+   ``delta-hat`` is 0.037), so that they join the learned set but not the certified one. Without the cap
    term the lift carries neighbours far past the level (cart-pole, ``c = 0.01``: after one round
-   129 of 40,000 learned-set probes failed, values up to 0.29); the cap keeps every state the
-   source network put at or below ``c`` (band candidates, uniform points) at or below ``c``.
+   129 of 40,000 learned-set probes failed, values up to 0.29); the cap pulls every state the
+   source network put at or below ``c`` (band candidates, uniform points) back towards ``c``.
+   It is a penalty, not a bound: on the cart-pole (``--cap-weight 10 --steps 300``) 3,235 of the
+   3,972 band states that joined the learned set still rose past ``c = 0.01``, up to 0.169, and
+   ``--cap-weight 50`` shrank the learned set instead (docs/classics.md, "Lifting held states").
    Failed rows of every round are kept (newest last) and held rows too, so a later round does
    not forget an earlier round's corner.
 
