@@ -60,24 +60,17 @@ sys.path.insert(0, str(ROOT))
 from training.io import load_value_function, save_value_function  # noqa: E402
 
 
-def draw(vf, n: int, low: float, high: float, g: torch.Generator, batch: int = 200_000,
-         max_draws: int = 400) -> torch.Tensor:
-    """``n`` states uniform on ``{low < V(x, T) <= high}`` by rejection: ``-> [n, d]``."""
-    s, T = vf.system, float(vf.system.horizon)
-    out, have = [], 0
-    for _ in range(max_draws):
-        if have >= n:
-            break
-        x = s.sample_domain(batch, g)
-        with torch.no_grad():
-            v = vf.value(x, torch.full((batch,), T))
-        k = (v > low) & (v <= high)
-        out.append(x[k])
-        have += int(k.sum())
-    if have < n:
-        raise RuntimeError(f"only {have} of {n} states in ({low}, {high}] after "
-                           f"{max_draws * batch} draws")
-    return torch.cat(out)[:n]
+def draw(vf, n: int, low: float, high: float, g: torch.Generator
+         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` states uniform on ``{low < V(x, T) <= high}`` and their values: ``-> [n, d], [n]``
+    (:func:`safety_filter.verification.sampling.sample_level_set`, the verifier's rejection
+    sampler; ``high = inf`` is the whole level set; an empty band raises its
+    ``EmptyLevelSetError``)."""
+    from safety_filter.verification.sampling import sample_level_set
+
+    width = None if math.isinf(high) else high - low
+    x, v, _, _ = sample_level_set(vf, n, low, g, torch.float32, "cpu", width=width)
+    return x, v
 
 
 def lift_loss(v: torch.Tensor, J: torch.Tensor, ceiling: float) -> torch.Tensor:
@@ -194,12 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     for r in range(done, args.rounds):
         t0 = time.perf_counter()
         g = torch.Generator().manual_seed(args.seed * 1_000_003 + 7919 * (r + 1))
-        band = draw(vf, args.candidates, -args.band, 0.0, g)
-        inner = draw(vf, args.probes, 0.0, math.inf, g)
-        x = torch.cat([band, inner])
+        band, v_band = draw(vf, args.candidates, -args.band, 0.0, g)
+        inner, v_inner = draw(vf, args.probes, 0.0, math.inf, g)
+        x, v0 = torch.cat([band, inner]), torch.cat([v_band, v_inner])
         J = rollout(vf, x, cfg, full=True).cost
-        with torch.no_grad():
-            v0 = vf.value(x, torch.full((x.shape[0],), T))
         in_band = torch.arange(x.shape[0]) < band.shape[0]
         held, failed = in_band & (J > 0), J <= 0
         pool["held_x"] = torch.cat([pool["held_x"], x[held]])
@@ -208,8 +199,8 @@ def main(argv: list[str] | None = None) -> int:
         pool["fail_t"] = torch.cat([pool["fail_t"], torch.where(in_band, v0, J)[failed]])
         with torch.no_grad():
             vs = source.value(band, torch.full((band.shape[0],), T))
-        pool["cap_x"] = torch.cat([pool.get("cap_x", torch.zeros(0, s.state_dim)), band])
-        pool["cap_v"] = torch.cat([pool.get("cap_v", torch.zeros(0)), vs])
+        pool["cap_x"] = torch.cat([pool["cap_x"], band])
+        pool["cap_v"] = torch.cat([pool["cap_v"], vs])
         t1 = time.perf_counter()
         print(f"round {r}: band {band.shape[0]}, held {int(held.sum())}; learned-set probes "
               f"{inner.shape[0]}, failed {int((failed & ~in_band).sum())} (top value "

@@ -50,7 +50,7 @@ def test_cap_loss_by_hand():
     assert lift.cap_loss(v, vs, 0.02).item() == pytest.approx(0.03 / 3)
 
 
-def test_the_cap_holds_band_states_below_the_ceiling(model, tmp_path):
+def test_the_cap_pulls_band_states_back_towards_the_ceiling(model, tmp_path):
     """With ``--cap-weight 0`` the lift carries band states past ``c``; the cap pulls them back."""
     excess = {}
     for w in ("0", "30"):
@@ -65,11 +65,12 @@ def test_the_cap_holds_band_states_below_the_ceiling(model, tmp_path):
 
 def test_draw_stays_in_the_band(model):
     vf = load_value_function(model)
-    x = lift.draw(vf, 500, -0.5, 0.0, torch.Generator().manual_seed(1), batch=2000)
+    x, v_drawn = lift.draw(vf, 500, -0.5, 0.0, torch.Generator().manual_seed(1))
     v = vf.value(x, torch.full((500,), 1.0)).detach()
     assert x.shape == (500, 2) and bool(((v > -0.5) & (v <= 0.0)).all())
+    assert torch.allclose(v_drawn, v, atol=1e-6)
     with pytest.raises(RuntimeError, match="only"):
-        lift.draw(vf, 10, 5.0, 6.0, torch.Generator().manual_seed(1), batch=100, max_draws=3)
+        lift.draw(vf, 10, 5.0, 6.0, torch.Generator().manual_seed(1))
 
 
 def test_a_round_lifts_only_held_states_and_resumes(model, tmp_path):
